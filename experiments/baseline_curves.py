@@ -44,30 +44,41 @@ def run_setting(task, delay, seeds, env_steps, preset, out: Path) -> dict:
     sac = SAC(cfg, env)
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(seeds)])
     hps = sweep_hparams(SACHParams(), seeds)
-    train = jax.jit(jax.vmap(sac.train))
+    init = jax.jit(jax.vmap(sac.init))
+    chunk = jax.jit(jax.vmap(sac.chunk), donate_argnums=(0,))
+    ts = jax.block_until_ready(init(keys, hps))
     t = time.perf_counter()
-    compiled = train.lower(keys, hps, None).compile()
+    compiled = chunk.lower(ts, hps, None).compile()
     t_compile = time.perf_counter() - t
-    t = time.perf_counter()
-    _, m = jax.block_until_ready(compiled(keys, hps, None))
-    wall = time.perf_counter() - t
-    m = jax.device_get(m)
-    final = m["eval_return"][:, -1]
-    res = {
-        "task": task, "delay": delay, "episode_length": 100, "seeds": list(range(seeds)),
-        "config": dataclasses.asdict(cfg), "preset": preset, "commit": _commit(),
-        "device": jax.devices()[0].device_kind, "jax": jax.__version__,
-        "compile_s": t_compile, "wall_s": wall,
-        "env_steps_per_s_total": seeds * (cfg.total_env_steps - cfg.learning_starts) / wall,
-        "env_steps": m["env_steps"][0].tolist(),
-        "eval_return": m["eval_return"].tolist(),          # [seed][chunk]
-        "train_return": m["train_return"].tolist(),
-        "alpha": m["alpha"].tolist(),
-        "final_eval_mean": float(final.mean()), "final_eval_std": float(final.std()),
-        "best_eval_mean": float(m["eval_return"].mean(0).max()),
-    }
-    out.mkdir(parents=True, exist_ok=True)
     name = f"sac_{task}_{'dense' if delay == 0 else f'delay{delay}'}"
+    out.mkdir(parents=True, exist_ok=True)
+    hist: list[dict] = []
+    t = time.perf_counter()
+    res: dict = {}
+    for i in range(cfg.num_chunks):  # one jitted, vmapped chunk per host iteration
+        ts, mi = compiled(ts, hps, None)
+        hist.append(jax.device_get(mi))
+        wall = time.perf_counter() - t
+        m = {k: np.stack([h[k] for h in hist], axis=1) for k in hist[0]}  # [seed][chunk]
+        final = m["eval_return"][:, -1]
+        res = {
+            "task": task, "delay": delay, "episode_length": 100, "seeds": list(range(seeds)),
+            "config": dataclasses.asdict(cfg), "preset": preset, "commit": _commit(),
+            "device": jax.devices()[0].device_kind, "jax": jax.__version__,
+            "compile_s": t_compile, "wall_s": wall, "chunks_done": i + 1,
+            "complete": i + 1 == cfg.num_chunks,
+            "env_steps_per_s_total": seeds * (i + 1) * per_chunk / wall,
+            "env_steps": m["env_steps"][0].tolist(),
+            "eval_return": m["eval_return"].tolist(),          # [seed][chunk]
+            "train_return": m["train_return"].tolist(),
+            "alpha": m["alpha"].tolist(),
+            "final_eval_mean": float(final.mean()), "final_eval_std": float(final.std()),
+            "best_eval_mean": float(m["eval_return"].mean(0).max()),
+        }
+        (out / f"{name}.partial.json").write_text(json.dumps(res, indent=1))
+        print(f"[{name}] chunk {i + 1}/{cfg.num_chunks} env steps {res['env_steps'][-1]} "
+              f"eval {final.mean():.1f} ± {final.std():.1f} ({wall:.0f}s)", flush=True)
+    (out / f"{name}.partial.json").unlink(missing_ok=True)
     (out / f"{name}.json").write_text(json.dumps(res, indent=1))
     return res
 
@@ -80,6 +91,8 @@ def plot(out: Path, task: str):
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for f in sorted(out.glob(f"sac_{task}_*.json")):
+        if f.name.endswith(".partial.json"):
+            continue
         r = json.loads(f.read_text())
         x = np.asarray(r["env_steps"])
         y = np.asarray(r["eval_return"])
@@ -112,7 +125,10 @@ def main():
         print(f"{name}: final {r['final_eval_mean']:.1f} ± {r['final_eval_std']:.1f}, best mean "
               f"{r['best_eval_mean']:.1f}, compile {r['compile_s']:.0f}s, run {r['wall_s']:.0f}s, "
               f"{r['env_steps_per_s_total']:.0f} env steps/s total", flush=True)
-    plot(a.out, a.task)
+    try:
+        plot(a.out, a.task)
+    except ImportError as e:  # e.g. no matplotlib on the GPU machine: plot later
+        print(f"no plot: {e}")
 
 
 if __name__ == "__main__":
