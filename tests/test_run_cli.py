@@ -80,7 +80,7 @@ def test_help_documents_every_option(capsys):
 def test_full_pipeline_end_to_end_and_kill_resume_equals_uninterrupted(tmp_path):
     full = run.main(PIPE + ["--out", str(tmp_path), "--name", "full"])
     rep = json.loads((full / "report.json").read_text())
-    assert set(rep["final_returns"]) == {"SAC agent", "SAC continued", "UTILITY (utility)"}
+    assert set(rep["final_returns"]) == {"SAC agent", "SAC continued", "UTILITY"}
     for f in ("report.md", "returns.png", "dual.png", "explain/seed0/explanation.json"):
         assert (full / f).exists(), f
     # Killed during the agent stage, then resumed: every later stage runs and ends identically.

@@ -23,6 +23,44 @@ from utility_jax.agents.train import SAC, SACConfig, sweep_hparams
 from utility_jax.improve import ImproveConfig, ImproveContext, ImproveHParams, Improver
 from utility_jax.report.metrics import read_jsonl
 
+UTILITY_VARIANTS = {"utility": "utility", "shaping-only": "shaping_only",
+                    "constraint-only": "constraint_only", "shaping-no-diff": "shaping_no_diff",
+                    "rice-constraint": "constraint_only"}
+"""Methods run by UTILITY's triple loop (from pi_hat), with the Improver variant each uses.
+``rice-constraint`` is the constraint-only variant with the cost built from RICE's critical
+states (paper Table 3)."""
+
+BASELINES = {"sac": "continued", "rice": "rice", "sil": "sil", "lir": "lir"}
+"""Methods that fine-tune the agent's whole SAC state, with their ``utility_jax.baselines`` name."""
+
+METHODS: tuple[str, ...] = ("sac", "utility", "rice", "sil", "lir", "shaping-only",
+                            "constraint-only", "shaping-no-diff", "rice-constraint")
+"""Every improvement method of ``--methods`` (``sac`` = SAC continued, the control)."""
+
+METHOD_LABELS = {"sac": "SAC continued", "utility": "UTILITY", "rice": "RICE", "sil": "SIL",
+                 "lir": "LIR", "shaping-only": "shaping only", "constraint-only": "constraint only",
+                 "shaping-no-diff": "shaping without r - r_hat", "rice-constraint": "RICE+constraint"}
+"""Report names of the methods."""
+
+
+def method_dir(method: str) -> str:
+    """Sub-folder of the run directory that holds ``method``'s outputs."""
+    return {"utility": "improve", "sac": "continued"}.get(method, method)
+
+
+def check_methods(methods) -> tuple[str, ...]:
+    """Validate a list of method names (ValueError listing the known ones); keeps order, drops
+    repeats."""
+    out: list[str] = []
+    for m in methods:
+        if m not in METHODS:
+            raise ValueError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+        if m not in out:
+            out.append(m)
+    if not out:
+        raise ValueError(f"no method given; choose from {', '.join(METHODS)}")
+    return tuple(out)
+
 
 @dataclasses.dataclass(frozen=True)
 class PipelineConfig:
@@ -36,6 +74,11 @@ class PipelineConfig:
     """UTILITY's improvement (its sac.total_env_steps is the improvement budget)."""
     budget_fraction: float = 0.5
     """Cost budget b = budget_fraction * J_c of the agent's demonstrations."""
+    methods: tuple[str, ...] = ("utility", "sac")
+    """Improvement methods to run after the explanation (names of ``METHODS``), one after the
+    other, each with the same improvement budget and evaluation."""
+    method_preset: str = "cpu"
+    """Preset of the baselines' own configurations (``utility_jax.baselines.method_config``)."""
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -49,7 +92,13 @@ def _index(tree: Any, i: int) -> Any:
 def _final(records: list[dict], seeds: int) -> tuple[float, float]:
     last = max(r["chunk"] for r in records)
     vals = np.array([r["eval_return"] for r in records if r["chunk"] == last][:seeds])
-    return float(vals.mean()), float(vals.std())
+    # Sample std (ddof=1) as in the results tables (utility_jax.report.stats); 0 for one seed.
+    return float(vals.mean()), float(vals.std(ddof=1)) if vals.size > 1 else 0.0
+
+
+def _per_seed(records: list[dict], seeds: int) -> list[float]:
+    last = max(r["chunk"] for r in records)
+    return [float(r["eval_return"]) for r in records if r["chunk"] == last][:seeds]
 
 
 def continued_sac(agent_cfg: SACConfig, improve_cfg: ImproveConfig) -> SACConfig:
@@ -63,23 +112,11 @@ def continued_sac(agent_cfg: SACConfig, improve_cfg: ImproveConfig) -> SACConfig
         total_env_steps=agent_cfg.learning_starts + improve_cfg.num_chunks * per_chunk)
 
 
-def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, seeds: int,
-                    progress: bool = True, checkpoint_every: int = 1, log=print) -> dict:
-    """Run (or resume) the stages after the agent, given the agent's batched final state `ts`.
-
-    Returns {"summary": ..., "figures": [...]} for report.md / report.json.
-    """
+def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent: SAC, *, seed: int, seeds: int,
+                 progress: bool, log) -> list:
+    """The explanation of every seed's agent (loaded when already on disk)."""
     from utility_jax.explain import explain_preset, load_explanation, run_explanation
-    from utility_jax.explain.cost import cost_fn
-    from utility_jax.explain.irl import apply_reward
 
-    run_dir = Path(run_dir)
-    walls: dict[str, float] = {}
-    agent = SAC(cfg.agent, env)
-    agent_records = read_jsonl(run_dir / "agent" / "metrics.jsonl")
-
-    # ---- explain (per seed) ----------------------------------------------------------------
-    t = time.perf_counter()
     ecfg = dataclasses.replace(explain_preset(cfg.explain_preset), progress=progress)
     nets = agent.nets
     explanations = []
@@ -95,91 +132,198 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
             policy = lambda obs, key, actor=actor: policy_sample(nets, actor, obs, key)[0]
             ex = run_explanation(env, policy, ecfg, out, jax.random.PRNGKey(20_000 + seed + i))
         explanations.append(ex)
-    walls["explain"] = time.perf_counter() - t
-    jc_demo = np.array([e.metrics.get("cost_return_demos", 0.0) for e in explanations])
-    budgets = cfg.budget_fraction * jc_demo
+    return explanations
 
-    # ---- improve: UTILITY --------------------------------------------------------------------
-    ex0 = explanations[0]
+
+def _rice_constraint_context(env, cfg: PipelineConfig, run_dir: Path, ts, agent: SAC,
+                             explanations: list, *, seed: int, seeds: int, log):
+    """(ImproveContext with RICE's cost, budgets[S]) for ``rice-constraint``; cached on disk."""
+    from utility_jax.baselines import method_config
+    from utility_jax.baselines.rice_constraint import rice_cost
+    from utility_jax.checkpoint import latest_checkpoint, restore_checkpoint, save_checkpoint
+    from utility_jax.explain import explain_preset
+
+    ecfg = explain_preset(cfg.explain_preset)
+    rcfg = method_config("rice", cfg.method_preset)
+    fn = jax.jit(jax.vmap(lambda a, k: rice_cost(
+        env, agent.nets, a, k, num_demos=ecfg.num_demos, discount=ecfg.mc.discount,
+        rice_cfg=rcfg, cost_cfg=ecfg.cost)[:2]))
+    keys = jnp.stack([jax.random.PRNGKey(30_000 + seed + i) for i in range(seeds)])
+    d = run_dir / method_dir("rice-constraint") / "rice_cost"
+    path = latest_checkpoint(d)
+    if path is not None:
+        cost, jc = restore_checkpoint(path, jax.eval_shape(fn, ts.params.actor, keys))
+        log(f"[utility_jax] rice-constraint: RICE's critical-state cost loaded from {d}")
+    else:
+        log("[utility_jax] rice-constraint: RICE mask network and critical states of the agent")
+        cost, jc = jax.block_until_ready(fn(ts.params.actor, keys))
+        save_checkpoint(d, 0, (cost, jc), {"seeds": seeds, "seed": seed}, keep=1)
+    ctx = _stack([ImproveContext(e.actor_params, (e.reward_params, e.reward_scale), _index(cost, i))
+                  for i, e in enumerate(explanations)])
+    return ctx, cfg.budget_fraction * np.asarray(jax.device_get(jc))
+
+
+def _run_baseline(env, cfg: PipelineConfig, ccfg: SACConfig, method: str, ts, out_dir: Path, *,
+                  seed: int, seeds: int, checkpoint_every: int, progress: bool, log) -> None:
+    """Run (or resume) a baseline that fine-tunes the agent's whole state (RICE, SIL, LIR)."""
+    from utility_jax.baselines import BudgetConfig, make_improver, method_config
+
+    budget = BudgetConfig(env_steps=ccfg.num_chunks * ccfg.steps_per_env_chunk, sac=ccfg)
+    name = BASELINES[method]
+    imp = make_improver(name, env, budget, method_config(name, cfg.method_preset))
+    mhp = imp.default_hparams()
+    log(f"[utility_jax] {METHOD_LABELS[method]}: {budget.env_steps} env steps from the agent's "
+        "whole state")
+    init = jax.jit(jax.vmap(lambda k, h, a: imp.init(a, k, h, mhp)[0]))
+    chunk = jax.jit(jax.vmap(lambda st, h: imp.chunk(st, h, mhp)), donate_argnums=(0,))
+    run_chunks(init, lambda st, h, a: chunk(st, h), budget.num_chunks, out_dir, seed=seed,
+               seeds=seeds, hps=sweep_hparams(SACHParams(), seeds), context=ts,
+               checkpoint_every=checkpoint_every, progress=progress, desc=METHOD_LABELS[method])
+
+
+def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, seeds: int,
+                    progress: bool = True, checkpoint_every: int = 1, log=print) -> dict:
+    """Run (or resume) the stages after the agent, given the agent's batched final state `ts`:
+    the explanation (when a method needs it), then each of ``cfg.methods`` in turn, then the
+    report data. Returns {"summary": ..., "figures": [...]} for report.md / report.json.
+    """
+    from utility_jax.explain.cost import cost_fn
+    from utility_jax.explain.irl import apply_reward
+
+    run_dir = Path(run_dir)
+    methods = check_methods(cfg.methods)
+    walls: dict[str, float] = {}
+    agent = SAC(cfg.agent, env)
+    agent_records = read_jsonl(run_dir / "agent" / "metrics.jsonl")
+    explanations: list = []
+    budgets = np.zeros(seeds)
+    if any(m in UTILITY_VARIANTS for m in methods):
+        t = time.perf_counter()
+        explanations = _explain_all(env, cfg, run_dir, ts, agent, seed=seed, seeds=seeds,
+                                    progress=progress, log=log)
+        walls["explain"] = time.perf_counter() - t
+        jc_demo = np.array([e.metrics.get("cost_return_demos", 0.0) for e in explanations])
+        budgets = cfg.budget_fraction * jc_demo
+
+    ex0 = explanations[0] if explanations else None
 
     def r_hat_apply(p, obs, action):
         params, scale = p
         return scale.scale * apply_reward(ex0.reward_net, params, obs, action) + scale.shift
 
-    improver = Improver(cfg.improve, env, r_hat_apply, cost_fn)
-    ctx = _stack([ImproveContext(e.actor_params, (e.reward_params, e.reward_scale), e.cost_params)
-                  for e in explanations])
-    base = ImproveHParams()
-    hps = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (seeds,)),
-                                 base._replace(budget=0.0))
-    hps = hps._replace(budget=jnp.asarray(budgets, jnp.float32))
-    t = time.perf_counter()
-    log(f"[utility_jax] improve ({cfg.improve.variant}): {cfg.improve.sac.total_env_steps} env steps, "
-        f"budget b = {np.round(budgets, 4).tolist()}")
-    run_chunks(jax.jit(jax.vmap(improver.init)),
-               jax.jit(jax.vmap(improver.chunk), donate_argnums=(0,)),
-               cfg.improve.num_chunks, run_dir / "improve", seed=seed, seeds=seeds, hps=hps,
-               context=ctx, checkpoint_every=checkpoint_every, progress=progress, desc="improve")
-    walls["improve"] = time.perf_counter() - t
-
-    # ---- control: SAC continued from the agent ----------------------------------------------
-    t = time.perf_counter()
     ccfg = continued_sac(cfg.agent, cfg.improve)
-    cont = SAC(ccfg, env)
-    # Starts from the agent's whole state (networks, temperature, optimisers, buffer, envs).
-    run_chunks(lambda k, h, c: jax.tree_util.tree_map(jnp.copy, ts),
-               jax.jit(jax.vmap(lambda s, h, c: cont.chunk(s, h, None), in_axes=(0, 0, None)),
-                       donate_argnums=(0,)),
-               ccfg.num_chunks, run_dir / "continued", seed=seed, seeds=seeds,
-               hps=sweep_hparams(SACHParams(), seeds), context=None,
-               checkpoint_every=checkpoint_every, progress=progress, desc="SAC continued")
-    walls["continued"] = time.perf_counter() - t
+    records: dict[str, list[dict]] = {}
+    method_budgets: dict[str, list[float]] = {}
+    improvers: dict[str, Any] = {}
+    for method in methods:
+        out_dir = run_dir / method_dir(method)
+        label = METHOD_LABELS[method]
+        t = time.perf_counter()
+        if method in UTILITY_VARIANTS:
+            icfg = dataclasses.replace(cfg.improve, variant=UTILITY_VARIANTS[method])
+            improver = Improver(icfg, env, r_hat_apply, cost_fn)
+            improvers[method] = improver
+            if method == "rice-constraint":
+                ctx, b = _rice_constraint_context(env, cfg, run_dir, ts, agent, explanations,
+                                                  seed=seed, seeds=seeds, log=log)
+            else:
+                ctx = _stack([ImproveContext(e.actor_params, (e.reward_params, e.reward_scale),
+                                             e.cost_params) for e in explanations])
+                b = budgets
+            hps = jax.tree_util.tree_map(
+                lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (seeds,)),
+                ImproveHParams()._replace(budget=0.0))
+            hps = hps._replace(budget=jnp.asarray(b, jnp.float32))
+            method_budgets[method] = np.asarray(b).tolist()
+            log(f"[utility_jax] {label} (variant {icfg.variant}): {icfg.sac.total_env_steps} env "
+                f"steps from pi_hat" + (f", budget b = {np.round(b, 4).tolist()}"
+                                        if icfg.constrained else ""))
+            run_chunks(jax.jit(jax.vmap(improver.init)),
+                       jax.jit(jax.vmap(improver.chunk), donate_argnums=(0,)),
+                       icfg.num_chunks, out_dir, seed=seed, seeds=seeds, hps=hps, context=ctx,
+                       checkpoint_every=checkpoint_every, progress=progress, desc=label)
+        elif method == "sac":
+            cont = SAC(ccfg, env)
+            log(f"[utility_jax] {label}: {ccfg.num_chunks * ccfg.steps_per_env_chunk} env steps "
+                "from the agent's whole state")
+            # Starts from the agent's whole state (networks, temperature, optimisers, buffer, envs).
+            run_chunks(lambda k, h, c: jax.tree_util.tree_map(jnp.copy, ts),
+                       jax.jit(jax.vmap(lambda s, h, c, cont=cont: cont.chunk(s, h, None),
+                                        in_axes=(0, 0, None)), donate_argnums=(0,)),
+                       ccfg.num_chunks, out_dir, seed=seed, seeds=seeds,
+                       hps=sweep_hparams(SACHParams(), seeds), context=None,
+                       checkpoint_every=checkpoint_every, progress=progress, desc=label)
+        else:
+            _run_baseline(env, cfg, ccfg, method, ts, out_dir, seed=seed, seeds=seeds,
+                          checkpoint_every=checkpoint_every, progress=progress, log=log)
+        walls[method] = time.perf_counter() - t
+        records[label] = read_jsonl(out_dir / "metrics.jsonl")
+        for r in records[label]:
+            if method in method_budgets:
+                r["budget"] = float(method_budgets[method][r["seed"] - seed])
 
     # ---- report ------------------------------------------------------------------------------
     from utility_jax.report.pipeline_report import plot_dual, plot_returns, plot_shaping
 
-    imp_records = read_jsonl(run_dir / "improve" / "metrics.jsonl")
-    cont_records = read_jsonl(run_dir / "continued" / "metrics.jsonl")
-    for r in imp_records:
-        r["budget"] = float(budgets[r["seed"] - seed])
-    # SAC continued counts env steps on from the agent's; UTILITY's curve is placed after the
-    # agent's steps too (the explanation's own env steps are reported, not drawn).
-    utility = f"UTILITY ({cfg.improve.variant})"
-    plot_returns(run_dir / "returns.png", {"SAC agent": agent_records,
-                                           "SAC continued": cont_records, utility: imp_records},
-                 offsets={utility: float(cfg.agent.total_env_steps)})
-    plot_dual(run_dir / "dual.png", imp_records)
-    figures = ["returns.png", "dual.png"]
-    # r vs r_theta on the first demonstration of seed 0.
-    try:
-        from utility_jax.checkpoint import latest_checkpoint, restore_checkpoint
+    # SAC continued counts env steps on from the agent's; the methods that start from pi_hat are
+    # placed after the agent's steps too (the explanation's own env steps are reported, not drawn).
+    offsets = {METHOD_LABELS[m]: float(cfg.agent.total_env_steps) for m in methods
+               if m in UTILITY_VARIANTS}
+    plot_returns(run_dir / "returns.png", {"SAC agent": agent_records, **records}, offsets=offsets)
+    figures = ["returns.png"]
+    constrained = [m for m in methods if m in UTILITY_VARIANTS and improvers[m].cfg.constrained]
+    if constrained:
+        plot_dual(run_dir / "dual.png", records[METHOD_LABELS[constrained[0]]])
+        figures.append("dual.png")
+    shaped = [m for m in methods if m in UTILITY_VARIANTS and improvers[m].cfg.shaped]
+    if shaped:  # r vs r_theta on the first demonstration of seed 0
+        m0 = shaped[0]
+        try:
+            from utility_jax.checkpoint import latest_checkpoint, restore_checkpoint
+            from utility_jax.explain.demos import collect_demos
 
-        tmpl = jax.eval_shape(jax.vmap(improver.init), seed_keys(seed, seeds), hps, ctx)
-        st = restore_checkpoint(latest_checkpoint(run_dir / "improve" / "checkpoints"), tmpl)
-        from utility_jax.explain.demos import collect_demos
-
-        pol = ex0.pi_hat(deterministic=True)
-        d = jax.jit(lambda k: collect_demos(env, pol, k, 1))(jax.random.PRNGKey(7))
-        obs, act, r = d.obs[0], d.action[0], d.reward[0]
-        rh = r_hat_apply((ex0.reward_params, ex0.reward_scale), obs, act)
-        rt = improver.shaped_reward(_index(st.theta, 0), r, rh)
-        plot_shaping(run_dir / "shaping.png", np.asarray(r), np.asarray(rh), np.asarray(rt),
-                     "one pi_hat trajectory: r, r_hat and the learned shaping reward (seed 0)")
-        figures.append("shaping.png")
-    except Exception as e:  # noqa: BLE001 - a missing picture must not lose the run's numbers
-        log(f"[utility_jax] shaping plot skipped: {e!r}")
+            imp0 = improvers[m0]
+            ctx0 = _stack([ImproveContext(e.actor_params, (e.reward_params, e.reward_scale),
+                                          e.cost_params) for e in explanations])
+            hps0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32),
+                                                                     (seeds,)), ImproveHParams())
+            tmpl = jax.eval_shape(jax.vmap(imp0.init), seed_keys(seed, seeds), hps0, ctx0)
+            st = restore_checkpoint(latest_checkpoint(run_dir / method_dir(m0) / "checkpoints"),
+                                    tmpl)
+            pol = ex0.pi_hat(deterministic=True)
+            d = jax.jit(lambda k: collect_demos(env, pol, k, 1))(jax.random.PRNGKey(7))
+            obs, act, r = d.obs[0], d.action[0], d.reward[0]
+            rh = r_hat_apply((ex0.reward_params, ex0.reward_scale), obs, act)
+            rt = imp0.shaped_reward(_index(st.theta, 0), r, rh)
+            plot_shaping(run_dir / "shaping.png", np.asarray(r), np.asarray(rh), np.asarray(rt),
+                         f"one pi_hat trajectory: r, r_hat and {METHOD_LABELS[m0]}'s learned "
+                         "shaping reward (seed 0)")
+            figures.append("shaping.png")
+        except Exception as e:  # noqa: BLE001 - a missing picture must not lose the run's numbers
+            log(f"[utility_jax] shaping plot skipped: {e!r}")
     for name in ("rewards.png", "misleading.png", "trajectories.png", "irl_curve.png"):
         if (run_dir / "explain" / f"seed{seed}" / name).exists():
             figures.append(f"explain/seed{seed}/{name}")
+    finals = {"SAC agent": _final(agent_records, seeds)}
+    finals.update({label: _final(recs, seeds) for label, recs in records.items()})
+    per_seed = {"SAC agent": _per_seed(agent_records, seeds)}
+    per_seed.update({label: _per_seed(recs, seeds) for label, recs in records.items()})
     summary = {
-        "final_returns": {"SAC agent": _final(agent_records, seeds),
-                          "SAC continued": _final(cont_records, seeds),
-                          utility: _final(imp_records, seeds)},
+        "methods": list(methods),
+        "final_returns": finals,
+        "final_returns_per_seed": per_seed,
         "improve_env_steps": cfg.improve.sac.total_env_steps,
+        "baseline_env_steps": ccfg.num_chunks * ccfg.steps_per_env_chunk,
         "budgets": budgets.tolist(),
-        "explanation": {k: v for k, v in explanations[0].metrics.items()
-                        if isinstance(v, (int, float)) and not isinstance(v, bool)},
+        "method_budgets": method_budgets,
+        "explanation": ({k: v for k, v in ex0.metrics.items()
+                         if isinstance(v, (int, float)) and not isinstance(v, bool)}
+                        if ex0 is not None else {}),
         "stage_wall_s": {k: round(v, 1) for k, v in walls.items()},
-        "improve_over_continued_wall_ratio": walls["improve"] / max(walls["continued"], 1e-9),
     }
+    if "sac" in walls:
+        summary["wall_ratio_vs_sac_continued"] = {
+            METHOD_LABELS[m]: walls[m] / max(walls["sac"], 1e-9) for m in methods if m != "sac"}
+        if "utility" in walls:
+            summary["improve_over_continued_wall_ratio"] = walls["utility"] / max(walls["sac"], 1e-9)
     return {"summary": summary, "figures": figures}

@@ -5,8 +5,10 @@ Stages (each writes into the run directory and is resumed or skipped when alread
   evaluate   deterministic ground-truth evaluation of the agent
   explain    per seed: demonstrations of the black-box agent, ML-IRL r_hat / pi_hat, Monte-Carlo
              Q of pi_hat, misleading pairs C, cost c (utility_jax.explain)
-  improve    UTILITY's constrained bi-level triple loop from pi_hat (vmapped seeds)
-  continued  the control: plain SAC continued from the agent for the same extra env steps
+  methods    each of --methods in turn, same improvement budget and evaluation (vmapped seeds):
+             utility (UTILITY's constrained bi-level triple loop from pi_hat), sac (the control:
+             plain SAC continued from the agent), rice, sil, lir, and the ablations shaping-only,
+             constraint-only, shaping-no-diff, rice-constraint
   report     report.md / report.json / PNG plots
 """
 
@@ -23,9 +25,8 @@ from typing import Literal, Optional
 
 import tyro
 
-MISSING_STAGES = {
-    "baselines": "issue 6 (RICE, SIL, LIR through --method)",
-}
+Method = Literal["sac", "utility", "rice", "sil", "lir", "shaping-only", "constraint-only",
+                 "shaping-no-diff", "rice-constraint"]
 
 
 @dataclasses.dataclass
@@ -66,8 +67,10 @@ class RunArgs:
     """Deterministic GPU kernels and highest matmul precision (slower)."""
     progress: bool = True
     """Show progress bars."""
-    variant: Literal["utility", "shaping_only", "constraint_only", "shaping_no_diff"] = "utility"
-    """UTILITY variant of the improve stage (ablations of paper Tables 2-3)."""
+    methods: tuple[Method, ...] = ("utility", "sac")
+    """Improvement methods, run one after the other with the same budget: utility, sac (SAC
+    continued), rice, sil, lir; ablations (paper Tables 2-3) shaping-only, constraint-only,
+    shaping-no-diff, rice-constraint."""
     budget_fraction: float = 0.5
     """Cost budget b as a fraction of J_c of the agent's demonstrations."""
     agent_only: bool = False
@@ -79,7 +82,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
 
     return {
         "task": args.task, "delay": args.delay, "episode_length": args.episode_length,
-        "preset": preset, "seeds": args.seeds, "seed": args.seed, "variant": args.variant,
+        "preset": preset, "seeds": args.seeds, "seed": args.seed, "methods": list(args.methods),
         "budget_fraction": args.budget_fraction,
         "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
@@ -125,10 +128,11 @@ def main(argv: list[str] | None = None) -> Path:
 
     if args.resume is not None:
         saved = _check_resume(Path(args.resume), args)
-        for field in ("task", "delay", "episode_length", "seeds", "seed", "variant",
-                      "budget_fraction"):
+        for field in ("task", "delay", "episode_length", "seeds", "seed", "budget_fraction"):
             if field in saved:
                 setattr(args, field, saved[field])
+        if "methods" not in args._explicit and "methods" in saved:
+            args.methods = tuple(saved["methods"])
         preset = saved["preset"]
         from utility_jax.agents.train import SACConfig
         agent = saved["agent"]
@@ -182,7 +186,6 @@ def main(argv: list[str] | None = None) -> Path:
     print(f"[utility_jax] agent ground-truth return: {evaluation['mean']:.1f} ± "
           f"{evaluation['std']:.1f} over {args.seeds} seed(s) ({t_agent:.0f} s)")
 
-    missing = ", ".join(f"{k} [{v}]" for k, v in MISSING_STAGES.items())
     if args.agent_only:
         summary = ["# utility_jax run", "", f"- task: {args.task} (delay {args.delay}, "
                    f"T={args.episode_length}), preset {preset}, seeds {args.seeds}",
@@ -192,27 +195,25 @@ def main(argv: list[str] | None = None) -> Path:
         print(f"[utility_jax] wrote {run_dir}/report.md")
         return run_dir
 
-    # Stages: explain -> improve -> SAC continued -> report --------------------------------
-    import dataclasses as dc
-
-    from utility_jax.pipeline import PipelineConfig, run_after_agent
+    # Stages: explain -> methods -> report ----------------------------------------------
+    from utility_jax.pipeline import PipelineConfig, check_methods, run_after_agent
     from utility_jax.presets import improve_preset
     from utility_jax.report.pipeline_report import write_report
 
-    icfg = dc.replace(improve_preset(preset), variant=args.variant)
+    icfg = improve_preset(preset)
     icfg.validate()
     pcfg = PipelineConfig(agent=cfg, explain_preset=preset, improve=icfg,
-                          budget_fraction=args.budget_fraction)
+                          budget_fraction=args.budget_fraction, methods=check_methods(args.methods),
+                          method_preset=preset)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,
                           progress=args.progress, checkpoint_every=args.checkpoint_every)
     summary = {"task": args.task, "delay": args.delay, "episode_length": args.episode_length,
                "preset": preset, "seeds": args.seeds, "device": jax.devices()[0].device_kind,
-               "missing_stages": missing, **out["summary"]}
+               **out["summary"]}
     summary["stage_wall_s"]["agent"] = round(t_agent, 1)
     path = write_report(run_dir, summary, out["figures"])
     for name, (m, s) in summary["final_returns"].items():
         print(f"[utility_jax] {name}: {m:.2f} ± {s:.2f}")
-    print(f"[utility_jax] not implemented yet: {missing}")
     print(f"[utility_jax] wrote {path}")
     return run_dir
 

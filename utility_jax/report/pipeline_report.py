@@ -112,7 +112,7 @@ def write_report(run_dir: Path, summary: dict[str, Any], figures: list[str]) -> 
         lines += ["", "## Explanation", ""]
         lines += [f"- {k}: {v:.4g}" if isinstance(v, float) else f"- {k}: {v}"
                   for k, v in ex.items()]
-    for k in ("stage_wall_s", "missing_stages"):
+    for k in ("stage_wall_s", "wall_ratio_vs_sac_continued", "method_budgets"):
         if summary.get(k):
             lines += ["", f"- {k}: {summary[k]}"]
     lines += [""] + [f"![{f}]({f})" for f in figures] + [""]

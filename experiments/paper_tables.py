@@ -1,0 +1,213 @@
+"""Accumulate the paper's comparison tables (1-3, 6-10) from runs of ``python -m utility_jax.run``.
+
+One call trains the SAC agent of one (task, setting) for N vmapped seeds, explains it, and runs
+the requested methods one after the other with the same improvement budget (they share the agent).
+The per-seed final ground-truth returns of the agent and of every method, the wall time of every
+stage and the run's config are appended to ``<out>/<setting>_<task>.json``; methods already in
+that file are skipped, so a table is filled over several device calls (each call retrains the
+agent with the same seeds and records that agent's returns next to its methods).
+
+    # Table 1 + 2 + 3 cells of delayed ant (T=100), 3 seeds, paper-scale GPU preset:
+    python experiments/paper_tables.py --task ant --setting delayed --seeds 3 \\
+        --methods sac utility rice sil lir shaping-only constraint-only shaping-no-diff rice-constraint
+    # Render every table found under results/paper as markdown (with the paper's numbers):
+    python experiments/paper_tables.py --render
+
+Settings: ``delayed`` (delay 20, T=100; Tables 1-3), ``dense`` (delay 0, T=100; Tables 6, 8, 9),
+``delayed1000`` / ``dense1000`` (T=1000; Table 7). Table 10 is the wall time of each method's
+stage as a ratio to SAC continued's, from the same runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SETTINGS = {"delayed": (20, 100), "dense": (0, 100), "delayed1000": (20, 1000),
+            "dense1000": (0, 1000)}
+"""setting -> (delay, episode length)."""
+
+TABLES = {
+    "Table 1 (delayed reward, T=100)": ("delayed", ["SAC continued", "UTILITY", "RICE", "SIL",
+                                                    "LIR"]),
+    "Table 2 (ablation, delayed)": ("delayed", ["UTILITY", "shaping only", "constraint only"]),
+    "Table 3 (fidelity, delayed)": ("delayed", ["shaping only", "shaping without r - r_hat",
+                                                "constraint only", "RICE+constraint"]),
+    "Table 6 (dense reward, T=100)": ("dense", ["SAC continued", "UTILITY", "RICE", "SIL", "LIR"]),
+    "Table 7 (delayed reward, T=1000)": ("delayed1000", ["SAC continued", "UTILITY", "RICE", "SIL",
+                                                         "LIR"]),
+    "Table 8 (ablation, dense)": ("dense", ["UTILITY", "shaping only", "constraint only"]),
+    "Table 9 (fidelity, dense)": ("dense", ["shaping only", "shaping without r - r_hat",
+                                            "constraint only", "RICE+constraint"]),
+}
+"""Rendered tables: setting and method columns (the SAC agent column is always first)."""
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except Exception:
+        return "unknown"
+
+
+def results_path(out: Path, setting: str, task: str) -> Path:
+    """The JSON file that accumulates one (setting, task)."""
+    return out / f"{setting}_{task}.json"
+
+
+def done_methods(path: Path) -> set[str]:
+    """Method names (CLI names) already recorded in ``path``."""
+    if not path.exists():
+        return set()
+    return {m for r in json.loads(path.read_text())["runs"] for m in r["methods"]}
+
+
+def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path, preset: str,
+             work: Path, extra: list[str]) -> dict | None:
+    """Run the pipeline for the methods of (task, setting) not yet in ``out``; append the result."""
+    from utility_jax import run
+    from utility_jax.pipeline import METHOD_LABELS, check_methods
+
+    path = results_path(out, setting, task)
+    todo = [m for m in check_methods(methods) if m not in done_methods(path)]
+    if not todo:
+        print(f"[paper_tables] {path.name}: {', '.join(methods)} already recorded")
+        return None
+    delay, T = SETTINGS[setting]
+    name = f"{setting}_{task}_{time.strftime('%Y%m%d-%H%M%S')}"
+    argv = ["--task", task, "--delay", str(delay), "--episode-length", str(T), "--preset", preset,
+            "--seeds", str(seeds), "--out", str(work), "--name", name, "--methods", *todo, *extra]
+    print(f"[paper_tables] python -m utility_jax.run {' '.join(argv)}", flush=True)
+    t = time.perf_counter()
+    run_dir = run.main(argv)
+    rep = json.loads((run_dir / "report.json").read_text())
+    cfg = json.loads((run_dir / "config.json").read_text())
+    per_seed = rep["final_returns_per_seed"]
+    record = {
+        "commit": _commit(), "command": "python -m utility_jax.run " + " ".join(argv),
+        "device": rep.get("device"), "seeds": seeds, "preset": cfg["preset"],
+        "wall_s": time.perf_counter() - t, "agent": per_seed["SAC agent"],
+        "methods": {m: {"label": METHOD_LABELS[m], "final_per_seed": per_seed[METHOD_LABELS[m]],
+                        "wall_s": rep["stage_wall_s"].get(m)} for m in todo},
+        "stage_wall_s": rep["stage_wall_s"], "improve_env_steps": rep["improve_env_steps"],
+        "baseline_env_steps": rep["baseline_env_steps"], "method_budgets": rep["method_budgets"],
+        "explanation": rep.get("explanation", {}), "agent_config": cfg["agent"],
+    }
+    data = json.loads(path.read_text()) if path.exists() else {"task": task, "setting": setting,
+                                                               "delay": delay,
+                                                               "episode_length": T, "runs": []}
+    data["runs"].append(record)
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=1))
+    print(f"[paper_tables] wrote {path}")
+    return record
+
+
+def collect(out: Path) -> dict:
+    """{setting: {task: {label: {"final": [...], "agent": [...], "wall_s": float,
+    "continued": [...] | None}}}} from every results file under ``out``.
+
+    A method is compared with the agent (and SAC continued) of its own run."""
+    table: dict = {}
+    for f in sorted(out.glob("*_*.json")):
+        d = json.loads(f.read_text())
+        if "runs" not in d:
+            continue
+        cells = table.setdefault(d["setting"], {}).setdefault(d["task"], {})
+        for r in d["runs"]:
+            cont = r["methods"].get("sac", {}).get("final_per_seed")
+            cells.setdefault("SAC agent", {"final": r["agent"], "agent": r["agent"]})
+            for v in r["methods"].values():
+                cells[v["label"]] = {"final": v["final_per_seed"], "agent": r["agent"],
+                                     "continued": cont, "wall_s": v["wall_s"],
+                                     "sac_wall_s": r["stage_wall_s"].get("sac"),
+                                     "commit": r["commit"], "device": r["device"],
+                                     "command": r["command"]}
+    return table
+
+
+def render(out: Path) -> str:
+    """Markdown of every table with data under ``out`` (ours: mean ± std, 95% bootstrap CI and the
+    relative improvement over the agent of the same run; the paper's relative improvements)."""
+    import numpy as np
+
+    from utility_jax.report.stats import summarise_cell
+
+    data = collect(out)
+    lines: list[str] = []
+    for title, (setting, cols) in TABLES.items():
+        cells = data.get(setting, {})
+        if not cells:
+            continue
+        cols = ["SAC agent"] + cols
+        lines += [f"### {title}", "", "| task | " + " | ".join(cols) + " |",
+                  "|---" * (len(cols) + 1) + "|"]
+        for task, row in sorted(cells.items()):
+            out_cells = []
+            for c in cols:
+                v = row.get(c)
+                if v is None:
+                    out_cells.append("—")
+                    continue
+                s = summarise_cell(v["final"], v["agent"], v.get("continued"))
+                txt = f"{s['mean']:.1f} ± {s['std']:.1f}"
+                if c != "SAC agent":
+                    rel = s["vs_agent"].get("rel_pct")
+                    txt += f"<br>{rel:+.1f}% vs agent" if rel is not None else ""
+                out_cells.append(txt)
+            lines.append(f"| {task} | " + " | ".join(out_cells) + " |")
+        lines.append("")
+    # Table 10: wall time of each method's stage relative to SAC continued (same runs).
+    rows = []
+    for setting, tasks in data.items():
+        for task, row in sorted(tasks.items()):
+            ratios = {c: v["wall_s"] / v["sac_wall_s"] for c, v in row.items()
+                      if v.get("wall_s") and v.get("sac_wall_s")}
+            if ratios:
+                rows.append((f"{setting} {task}", ratios))
+    if rows:
+        cols = sorted({c for _, r in rows for c in r})
+        lines += ["### Table 10 (wall time of each method's stage / SAC continued's, same env "
+                  "steps)", "", "| setting, task | " + " | ".join(cols) + " |",
+                  "|---" * (len(cols) + 1) + "|"]
+        lines += [f"| {n} | " + " | ".join(f"{r[c]:.2f}x" if c in r else "—" for c in cols) + " |"
+                  for n, r in rows]
+        lines.append("")
+    del np
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command-line entry (see the module docstring)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--task", nargs="+", default=["ant"])
+    p.add_argument("--setting", choices=sorted(SETTINGS), default="delayed")
+    p.add_argument("--methods", nargs="+", default=["sac", "utility", "rice", "sil", "lir"])
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--preset", default="auto")
+    p.add_argument("--out", type=Path, default=Path("results/paper"))
+    p.add_argument("--work", type=Path, default=Path("runs/paper"),
+                   help="parent of the run directories (deleted after a cell unless --keep)")
+    p.add_argument("--keep", action="store_true", help="keep the run directories")
+    p.add_argument("--render", action="store_true", help="print the tables found under --out")
+    p.add_argument("extra", nargs="*", help="more `utility_jax.run` options, after --")
+    a = p.parse_args(argv)
+    if a.render:
+        md = render(a.out)
+        print(md)
+        (a.out / "tables.md").write_text(md)
+        return
+    for task in a.task:
+        run_cell(task, a.setting, a.methods, a.seeds, a.out, a.preset, a.work, a.extra)
+        if not a.keep:
+            shutil.rmtree(a.work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
