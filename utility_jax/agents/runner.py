@@ -4,7 +4,9 @@ The loop runs ``S`` seeds at once: the train state carries a leading seed axis a
 function is ``jax.vmap(SAC.chunk)`` compiled once (donating the state). Between chunks it writes one
 metrics line per seed and, every ``checkpoint_every`` chunks, an orbax checkpoint of the whole
 state (networks, targets, temperature, optimiser states, buffer, env states, keys). A run that was
-stopped resumes from its newest checkpoint and continues bit-identically.
+stopped resumes from its newest checkpoint and continues bit-identically. With a ``mesh``
+(``utility_jax.sharding.seed_mesh``) the seed axis of the state, hparams and context is sharded
+over the mesh's devices; without one everything lives on the default device, as before.
 """
 
 from __future__ import annotations
@@ -28,8 +30,15 @@ def seed_keys(seed: int, n: int) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(seed + i) for i in range(n)])
 
 
-def compile_sweep(sac: SAC):
-    """Jitted (init, chunk) of SAC over a leading seed axis; chunk donates its state argument."""
+def compile_sweep(sac: SAC, mesh=None):
+    """Jitted (init, chunk) of SAC over a leading seed axis; chunk donates its state argument.
+
+    With a `mesh` both are ``sweep_jit``-ed: the seed axis is sharded over the mesh's devices.
+    """
+    if mesh is not None:
+        from utility_jax.sharding import sweep_jit
+
+        return sweep_jit(sac.init, mesh), sweep_jit(sac.chunk, mesh, donate_argnums=(0,))
     init = jax.jit(jax.vmap(sac.init))
     chunk = jax.jit(jax.vmap(sac.chunk), donate_argnums=(0,))
     return init, chunk
@@ -47,20 +56,21 @@ def run_sac(
     stop_after_chunks: int | None = None,
     progress: bool = True,
     desc: str = "sac",
+    mesh=None,
 ) -> tuple[TrainState, list[dict], dict]:
     """Train `seeds` vmapped SAC runs, resuming from out_dir/checkpoints when one exists.
 
     Returns (batched final state, metric records of this call, timing info). With
     `stop_after_chunks` the loop stops (after checkpointing) once that many chunks are done in
-    total, which simulates an interruption.
+    total, which simulates an interruption. With a `mesh` the seeds are sharded over its devices.
     """
     rps = None if reward_params is None else jax.tree_util.tree_map(
         lambda x: jnp.broadcast_to(x, (seeds,) + jnp.shape(x)), reward_params)
-    init, chunk = compile_sweep(sac)
+    init, chunk = compile_sweep(sac, mesh)
     return run_chunks(lambda k, h, c: init(k, h), chunk, sac.cfg.num_chunks, out_dir, seed=seed,
                       seeds=seeds, hps=sweep_hparams(hp, seeds), context=rps,
                       checkpoint_every=checkpoint_every, stop_after_chunks=stop_after_chunks,
-                      progress=progress, desc=desc)
+                      progress=progress, desc=desc, mesh=mesh)
 
 
 def run_chunks(
@@ -77,6 +87,7 @@ def run_chunks(
     stop_after_chunks: int | None = None,
     progress: bool = True,
     desc: str = "stage",
+    mesh=None,
 ):
     """Generic resumable host loop over jitted, seed-batched chunks.
 
@@ -84,11 +95,19 @@ def run_chunks(
     are already vmapped over seeds and jitted (chunk donating its state); `metrics` is a dict of
     [S] arrays and must hold `eval_return` and `env_steps`. Writes out_dir/metrics.jsonl (one
     line per chunk and seed) and out_dir/checkpoints; resumes from the newest checkpoint.
+    With a `mesh`, the state, hps and context are placed with their seed axis sharded over its
+    devices (context leaves without a leading seed axis replicated); jit `chunk` with
+    ``utility_jax.sharding.sweep_jit`` so its outputs keep that sharding.
     """
     out_dir = Path(out_dir)
     ckpt_dir = out_dir / "checkpoints"
     metrics_path = out_dir / "metrics.jsonl"
     keys = seed_keys(seed, seeds)
+    if mesh is not None:
+        from utility_jax.sharding import check_seeds, shard_seeds
+
+        check_seeds(seeds, mesh)
+        hps, context = shard_seeds(hps, mesh), shard_seeds(context, mesh, seeds=seeds)
 
     t0 = time.perf_counter()
     latest = latest_checkpoint(ckpt_dir)
@@ -99,7 +118,10 @@ def run_chunks(
             raise CheckpointError(
                 f"checkpoint {latest} was written with seed={meta.get('seed')} seeds="
                 f"{meta.get('seeds')}, not seed={seed} seeds={seeds}: resume with the same seeds")
-        template = jax.eval_shape(init, keys, hps, context)
+        from utility_jax.sharding import placed_like
+
+        # Placed templates let orbax restore a checkpoint saved on another number of devices.
+        template = placed_like(jax.eval_shape(init, keys, hps, context), mesh)
         ts = restore_checkpoint(latest, template)
         done = int(meta["chunks_done"])
         truncate_jsonl(metrics_path, lambda r: r.get("chunk", 0) < done)
@@ -108,7 +130,8 @@ def run_chunks(
         done = 0
         metrics_path.unlink(missing_ok=True)
     # Commit fresh and restored states alike to the device, so the chunk compiles once for both.
-    ts = jax.block_until_ready(jax.device_put(ts, jax.devices()[0]))
+    ts = jax.block_until_ready(jax.device_put(ts, jax.devices()[0]) if mesh is None
+                               else shard_seeds(ts, mesh))
     t_init = time.perf_counter() - t0
 
     total = num_chunks
