@@ -63,3 +63,25 @@ def test_unknown_method_is_refused_before_any_work(tmp_path):
         run.main(["--task", "point_mass", "--preset", "tiny", "--out", str(tmp_path),
                   "--methods", "utilty"])
     assert not any(tmp_path.iterdir())
+
+
+def test_sac_only_methods_are_refused_for_other_agents_before_any_work(tmp_path):
+    with pytest.raises(SystemExit, match="--agent-algo sac"):
+        run.main(["--task", "point_mass", "--preset", "tiny", "--out", str(tmp_path),
+                  "--agent-algo", "td3", "--methods", "utility", "rice"])
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_ppo_agent_is_explained_and_improved_as_a_black_box(tmp_path):
+    d = run.main(["--task", "point_mass", "--delay", "5", "--episode-length", "10", "--preset",
+                  "tiny", "--no-progress", "--out", str(tmp_path), "--name", "ppo",
+                  "--agent-algo", "ppo", "--methods", "sac", "constraint-only"])
+    rep = json.loads((d / "report.json").read_text())
+    assert set(rep["final_returns"]) == {"PPO agent", "PPO continued", "constraint only"}
+    cfg = json.loads((d / "config.json").read_text())
+    assert cfg["agent_algo"] == "ppo" and "unroll_length" in cfg["agent"]
+    # PPO continued spent the same env steps as the other baselines would.
+    recs = [json.loads(x) for x in (d / "continued" / "metrics.jsonl").read_text().splitlines()]
+    agent_steps = cfg["agent"]["total_env_steps"]
+    assert recs[-1]["env_steps"] - agent_steps == rep["baseline_env_steps"]

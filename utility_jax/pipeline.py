@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from utility_jax.agents.runner import run_chunks, seed_keys
-from utility_jax.agents.sac import SACHParams, policy_sample
+from utility_jax.agents.sac import SACHParams
 from utility_jax.agents.train import SAC, SACConfig, sweep_hparams
 from utility_jax.improve import ImproveConfig, ImproveContext, ImproveHParams, Improver
 from utility_jax.report.metrics import read_jsonl
@@ -40,7 +40,21 @@ METHODS: tuple[str, ...] = ("sac", "utility", "rice", "sil", "lir", "shaping-onl
 METHOD_LABELS = {"sac": "SAC continued", "utility": "UTILITY", "rice": "RICE", "sil": "SIL",
                  "lir": "LIR", "shaping-only": "shaping only", "constraint-only": "constraint only",
                  "shaping-no-diff": "shaping without r - r_hat", "rice-constraint": "RICE+constraint"}
-"""Report names of the methods."""
+"""Report names of the methods (for a SAC agent; see ``method_label``)."""
+
+SAC_ONLY = ("rice", "sil", "lir", "rice-constraint")
+"""Methods built on the SAC agent's own state or networks (not run for PPO/TD3 agents)."""
+
+
+def agent_label(algo: str = "sac") -> str:
+    """Report name of the base agent, e.g. "SAC agent"."""
+    return f"{algo.upper()} agent"
+
+
+def method_label(method: str, algo: str = "sac") -> str:
+    """Report name of ``method`` when the base agent is trained by ``algo`` ("sac" is then
+    "<ALGO> continued": the agent's own algorithm trained on for the same env steps)."""
+    return f"{algo.upper()} continued" if method == "sac" else METHOD_LABELS[method]
 
 
 def method_dir(method: str) -> str:
@@ -48,13 +62,18 @@ def method_dir(method: str) -> str:
     return {"utility": "improve", "sac": "continued"}.get(method, method)
 
 
-def check_methods(methods) -> tuple[str, ...]:
-    """Validate a list of method names (ValueError listing the known ones); keeps order, drops
-    repeats."""
+def check_methods(methods, algo: str = "sac") -> tuple[str, ...]:
+    """Validate a list of method names for an agent trained by ``algo`` (ValueError saying what
+    to do); keeps order, drops repeats."""
     out: list[str] = []
     for m in methods:
         if m not in METHODS:
             raise ValueError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+        if algo != "sac" and m in SAC_ONLY:
+            ok = [x for x in METHODS if x not in SAC_ONLY]
+            raise ValueError(f"method {m!r} fine-tunes a SAC agent's own state and is not "
+                             f"implemented for a {algo.upper()} agent: use --agent-algo sac, or "
+                             f"choose from {', '.join(ok)}")
         if m not in out:
             out.append(m)
     if not out:
@@ -66,8 +85,9 @@ def check_methods(methods) -> tuple[str, ...]:
 class PipelineConfig:
     """Budgets of every stage (static)."""
 
-    agent: SACConfig
-    """The SAC agent that is explained and improved."""
+    agent: Any
+    """Config of the base agent that is explained and improved (SACConfig, PPOConfig or
+    TD3Config, matching ``agent_algo``)."""
     explain_preset: str
     """Preset of the explanation stage (see utility_jax.explain.explain_preset)."""
     improve: ImproveConfig
@@ -77,6 +97,8 @@ class PipelineConfig:
     methods: tuple[str, ...] = ("utility", "sac")
     """Improvement methods to run after the explanation (names of ``METHODS``), one after the
     other, each with the same improvement budget and evaluation."""
+    agent_algo: str = "sac"
+    """The base agent's algorithm: sac, ppo or td3."""
     method_preset: str = "cpu"
     """Preset of the baselines' own configurations (``utility_jax.baselines.method_config``)."""
 
@@ -101,35 +123,57 @@ def _per_seed(records: list[dict], seeds: int) -> list[float]:
     return [float(r["eval_return"]) for r in records if r["chunk"] == last][:seeds]
 
 
-def continued_sac(agent_cfg: SACConfig, improve_cfg: ImproveConfig) -> SACConfig:
-    """The SAC-continued control's config: the agent's sizes, the improvement's env-step budget
-    (same num_envs and chunking, so the same evaluation points)."""
+def continued_config(agent_cfg: Any, improve_cfg: ImproveConfig) -> Any:
+    """Config of the "<agent> continued" control and of the baselines: the agent's sizes, the
+    improvement's env-step budget and chunking (one chunk = one improvement chunk's env steps, so
+    every method is evaluated at the same points). Raises BudgetError when the agent's vector
+    step does not divide a chunk."""
+    from utility_jax.agents.ppo import PPOConfig
+    from utility_jax.errors import BudgetError
+
     s = improve_cfg.sac
     per_chunk = s.steps_per_chunk * improve_cfg.env_steps_per_iteration
-    steps_per_chunk = per_chunk // agent_cfg.num_envs
+    if isinstance(agent_cfg, PPOConfig):
+        it = agent_cfg.steps_per_iteration
+        if per_chunk % it:
+            raise BudgetError(f"PPO collects {it} env steps per iteration, which does not divide the "
+                              f"improvement's {per_chunk} env steps per chunk: choose num_envs * "
+                              "unroll_length dividing it")
+        return dataclasses.replace(agent_cfg, iterations_per_chunk=per_chunk // it,
+                                   total_env_steps=improve_cfg.num_chunks * per_chunk)
+    if per_chunk % agent_cfg.num_envs:
+        raise BudgetError(f"num_envs={agent_cfg.num_envs} does not divide the improvement's "
+                          f"{per_chunk} env steps per chunk")
     return dataclasses.replace(
-        agent_cfg, steps_per_chunk=steps_per_chunk,
+        agent_cfg, steps_per_chunk=per_chunk // agent_cfg.num_envs,
         total_env_steps=agent_cfg.learning_starts + improve_cfg.num_chunks * per_chunk)
 
 
-def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent: SAC, *, seed: int, seeds: int,
+continued_sac = continued_config
+"""Former name of :func:`continued_config`."""
+
+
+def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: int, seeds: int,
                  progress: bool, log) -> list:
-    """The explanation of every seed's agent (loaded when already on disk)."""
+    """The explanation of every seed's agent (loaded when already on disk). The agent is a black
+    box: only its stochastic policy's actions on the demonstrations are used."""
+    from utility_jax.agents.algos import actor_params, policy_fn
     from utility_jax.explain import explain_preset, load_explanation, run_explanation
 
     ecfg = dataclasses.replace(explain_preset(cfg.explain_preset), progress=progress)
-    nets = agent.nets
+    act = policy_fn(agent)
+    actors = jax.vmap(lambda t: actor_params(agent, t))(ts)
     explanations = []
     for i in range(seeds):
         out = run_dir / "explain" / f"seed{seed + i}"
-        actor = _index(ts.params.actor, i)
+        actor = _index(actors, i)
         try:
             ex = load_explanation(out, env, ecfg)
             log(f"[utility_jax] explain seed {seed + i}: loaded from {out}")
         except Exception:
             log(f"[utility_jax] explain seed {seed + i}: demonstrations, ML-IRL, Monte-Carlo Q, "
                 "misleading pairs, cost")
-            policy = lambda obs, key, actor=actor: policy_sample(nets, actor, obs, key)[0]
+            policy = lambda obs, key, actor=actor: act(actor, obs, key)
             ex = run_explanation(env, policy, ecfg, out, jax.random.PRNGKey(20_000 + seed + i))
         explanations.append(ex)
     return explanations
@@ -191,9 +235,12 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
     from utility_jax.explain.irl import apply_reward
 
     run_dir = Path(run_dir)
-    methods = check_methods(cfg.methods)
+    methods = check_methods(cfg.methods, cfg.agent_algo)
     walls: dict[str, float] = {}
-    agent = SAC(cfg.agent, env)
+    from utility_jax.agents.algos import default_hparams, make_agent
+
+    agent = make_agent(cfg.agent_algo, env, cfg.agent)
+    a_label = agent_label(cfg.agent_algo)
     agent_records = read_jsonl(run_dir / "agent" / "metrics.jsonl")
     explanations: list = []
     budgets = np.zeros(seeds)
@@ -211,13 +258,13 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
         params, scale = p
         return scale.scale * apply_reward(ex0.reward_net, params, obs, action) + scale.shift
 
-    ccfg = continued_sac(cfg.agent, cfg.improve)
+    ccfg = continued_config(cfg.agent, cfg.improve)
     records: dict[str, list[dict]] = {}
     method_budgets: dict[str, list[float]] = {}
     improvers: dict[str, Any] = {}
     for method in methods:
         out_dir = run_dir / method_dir(method)
-        label = METHOD_LABELS[method]
+        label = method_label(method, cfg.agent_algo)
         t = time.perf_counter()
         if method in UTILITY_VARIANTS:
             icfg = dataclasses.replace(cfg.improve, variant=UTILITY_VARIANTS[method])
@@ -243,7 +290,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
                        icfg.num_chunks, out_dir, seed=seed, seeds=seeds, hps=hps, context=ctx,
                        checkpoint_every=checkpoint_every, progress=progress, desc=label)
         elif method == "sac":
-            cont = SAC(ccfg, env)
+            cont = make_agent(cfg.agent_algo, env, ccfg)
             log(f"[utility_jax] {label}: {ccfg.num_chunks * ccfg.steps_per_env_chunk} env steps "
                 "from the agent's whole state")
             # Starts from the agent's whole state (networks, temperature, optimisers, buffer, envs).
@@ -251,7 +298,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
                        jax.jit(jax.vmap(lambda s, h, c, cont=cont: cont.chunk(s, h, None),
                                         in_axes=(0, 0, None)), donate_argnums=(0,)),
                        ccfg.num_chunks, out_dir, seed=seed, seeds=seeds,
-                       hps=sweep_hparams(SACHParams(), seeds), context=None,
+                       hps=sweep_hparams(default_hparams(cont), seeds), context=None,
                        checkpoint_every=checkpoint_every, progress=progress, desc=label)
         else:
             _run_baseline(env, cfg, ccfg, method, ts, out_dir, seed=seed, seeds=seeds,
@@ -269,7 +316,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
     # placed after the agent's steps too (the explanation's own env steps are reported, not drawn).
     offsets = {METHOD_LABELS[m]: float(cfg.agent.total_env_steps) for m in methods
                if m in UTILITY_VARIANTS}
-    plot_returns(run_dir / "returns.png", {"SAC agent": agent_records, **records}, offsets=offsets)
+    plot_returns(run_dir / "returns.png", {a_label: agent_records, **records}, offsets=offsets)
     figures = ["returns.png"]
     constrained = [m for m in methods if m in UTILITY_VARIANTS and improvers[m].cfg.constrained]
     if constrained:
@@ -304,12 +351,15 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
     for name in ("rewards.png", "misleading.png", "trajectories.png", "irl_curve.png"):
         if (run_dir / "explain" / f"seed{seed}" / name).exists():
             figures.append(f"explain/seed{seed}/{name}")
-    finals = {"SAC agent": _final(agent_records, seeds)}
+    finals = {a_label: _final(agent_records, seeds)}
     finals.update({label: _final(recs, seeds) for label, recs in records.items()})
-    per_seed = {"SAC agent": _per_seed(agent_records, seeds)}
+    per_seed = {a_label: _per_seed(agent_records, seeds)}
     per_seed.update({label: _per_seed(recs, seeds) for label, recs in records.items()})
     summary = {
         "methods": list(methods),
+        "agent_algo": cfg.agent_algo,
+        "agent_label": a_label,
+        "method_labels": {m: method_label(m, cfg.agent_algo) for m in methods},
         "final_returns": finals,
         "final_returns_per_seed": per_seed,
         "improve_env_steps": cfg.improve.sac.total_env_steps,
@@ -323,7 +373,8 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
     }
     if "sac" in walls:
         summary["wall_ratio_vs_sac_continued"] = {
-            METHOD_LABELS[m]: walls[m] / max(walls["sac"], 1e-9) for m in methods if m != "sac"}
+            method_label(m, cfg.agent_algo): walls[m] / max(walls["sac"], 1e-9)
+            for m in methods if m != "sac"}
         if "utility" in walls:
             summary["improve_over_continued_wall_ratio"] = walls["utility"] / max(walls["sac"], 1e-9)
     return {"summary": summary, "figures": figures}

@@ -23,6 +23,41 @@ AGENT_PRESETS: dict[str, SACConfig] = {
 }
 
 
+def agent_preset(algo: str, name: str):
+    """The base agent's config of ``algo`` (sac, ppo, td3) in preset ``name`` (cpu, gpu, tiny).
+
+    TD3 uses the SAC preset's sizes. PPO's rollout width is chosen so that one iteration (or a
+    whole number of them) collects exactly one chunk of the improvement stage's env steps, so
+    that "PPO continued" can spend the same budget as every other method."""
+    from utility_jax.agents.ppo import PPOConfig
+    from utility_jax.agents.td3 import TD3Config
+
+    if name not in AGENT_PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(AGENT_PRESETS)}")
+    sac = AGENT_PRESETS[name]
+    if algo == "sac":
+        return sac
+    if algo == "td3":
+        keep = ("num_envs", "batch_size", "grad_updates_per_step", "buffer_size", "learning_starts",
+                "total_env_steps", "steps_per_chunk", "eval_episodes", "hidden", "discount", "tau")
+        return TD3Config(**{k: getattr(sac, k) for k in keep})
+    if algo == "ppo":
+        return {
+            # 64 x 25 = 1,600 env steps per iteration (= one cpu improvement chunk); 10 per chunk.
+            "cpu": PPOConfig(num_envs=64, unroll_length=25, num_minibatches=8, update_epochs=4,
+                             iterations_per_chunk=10, total_env_steps=64 * 25 * 10 * 12,
+                             eval_episodes=8, policy_hidden=(32, 32), value_hidden=(64, 64)),
+            # Brax-like: 2048 x 25 = 51,200 env steps per iteration (= one gpu improvement chunk).
+            "gpu": PPOConfig(num_envs=2048, unroll_length=25, num_minibatches=32, update_epochs=4,
+                             iterations_per_chunk=10, total_env_steps=2048 * 25 * 10 * 20,
+                             eval_episodes=32),
+            "tiny": PPOConfig(num_envs=4, unroll_length=10, num_minibatches=2, update_epochs=1,
+                              iterations_per_chunk=1, total_env_steps=4 * 10 * 2, eval_episodes=2,
+                              policy_hidden=(16, 16), value_hidden=(16, 16)),
+        }[name]
+    raise ValueError(f"unknown agent algorithm {algo!r}; choose one of sac, ppo, td3")
+
+
 def improve_preset(name: str):
     """UTILITY's improvement budget for a preset (see ImproveConfig)."""
     from utility_jax.improve import ImproveConfig

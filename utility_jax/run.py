@@ -1,7 +1,8 @@
 """``python -m utility_jax.run --task ant``: the staged end-to-end UTILITY job.
 
 Stages (each writes into the run directory and is resumed or skipped when already done):
-  agent      train the (non-optimal) SAC agent on the delayed task (vmapped seeds)
+  agent      train the (non-optimal) base agent on the delayed task (vmapped seeds): SAC, or
+             PPO / TD3 with --agent-algo
   evaluate   deterministic ground-truth evaluation of the agent
   explain    per seed: demonstrations of the black-box agent, ML-IRL r_hat / pi_hat, Monte-Carlo
              Q of pi_hat, misleading pairs C, cost c (utility_jax.explain)
@@ -41,6 +42,9 @@ class RunArgs:
     """Episode length T (time-limit truncation)."""
     preset: Literal["auto", "cpu", "gpu", "tiny"] = "auto"
     """Budget preset; auto picks gpu when JAX sees a GPU, else cpu."""
+    agent_algo: Literal["sac", "ppo", "td3"] = "sac"
+    """Algorithm of the base agent that is explained and improved (rice, sil, lir and
+    rice-constraint need a SAC agent)."""
     seeds: int = 1
     """Number of seeds, vmapped in one compiled program."""
     seed: int = 0
@@ -50,9 +54,10 @@ class RunArgs:
     num_envs: Optional[int] = None
     """Override the preset's number of parallel envs."""
     grad_updates_per_step: Optional[int] = None
-    """Override the preset's gradient updates per vector env step."""
+    """Override the preset's gradient updates per vector env step (SAC, TD3)."""
     steps_per_chunk: Optional[int] = None
-    """Override the preset's train steps per jitted chunk (one eval/checkpoint per chunk)."""
+    """Override the preset's train steps per jitted chunk (one eval/checkpoint per chunk; SAC,
+    TD3)."""
     out: Path = Path("runs")
     """Parent folder of new run directories."""
     name: Optional[str] = None
@@ -83,6 +88,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
     return {
         "task": args.task, "delay": args.delay, "episode_length": args.episode_length,
         "preset": preset, "seeds": args.seeds, "seed": args.seed, "methods": list(args.methods),
+        "agent_algo": args.agent_algo,
         "budget_fraction": args.budget_fraction,
         "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
@@ -120,10 +126,10 @@ def main(argv: list[str] | None = None) -> Path:
 
     import jax
 
-    from utility_jax.agents.runner import run_sac
-    from utility_jax.agents.train import SAC
+    from utility_jax.agents.algos import ALGORITHMS, actor_params, make_agent, run_agent
     from utility_jax.envs import make_env
-    from utility_jax.presets import AGENT_PRESETS, resolve_preset
+    from utility_jax.pipeline import check_methods
+    from utility_jax.presets import agent_preset, resolve_preset
     from utility_jax.report.metrics import to_jsonable
 
     if args.resume is not None:
@@ -133,41 +139,54 @@ def main(argv: list[str] | None = None) -> Path:
                 setattr(args, field, saved[field])
         if "methods" not in args._explicit and "methods" in saved:
             args.methods = tuple(saved["methods"])
+        args.agent_algo = saved.get("agent_algo", "sac")
         preset = saved["preset"]
-        from utility_jax.agents.train import SACConfig
-        agent = saved["agent"]
-        agent["hidden"] = tuple(agent["hidden"])
-        cfg = SACConfig(**agent)
+        agent = {k: tuple(v) if isinstance(v, list) else v for k, v in saved["agent"].items()}
+        cfg = ALGORITHMS[args.agent_algo].config(**agent)
         run_dir = Path(args.resume)
     else:
         preset = resolve_preset(args.preset)
         over = {k: getattr(args, k) for k in ("total_env_steps", "num_envs",
                                               "grad_updates_per_step", "steps_per_chunk")
                 if getattr(args, k) is not None}
-        cfg = dataclasses.replace(AGENT_PRESETS[preset], **over)
+        cfg = agent_preset(args.agent_algo, preset)
+        bad = [k for k in over if not hasattr(cfg, k)]
+        if bad:
+            raise SystemExit(f"--{bad[0].replace('_', '-')} does not apply to a "
+                             f"{args.agent_algo.upper()} agent; drop it")
+        cfg = dataclasses.replace(cfg, **over)
         run_dir = args.out / (args.name or f"{args.task}-{preset}-{time.strftime('%Y%m%d-%H%M%S')}")
     if args.seeds < 1:
         raise SystemExit("--seeds must be >= 1")
     cfg.validate()
+    if not args.agent_only:
+        try:
+            check_methods(args.methods, args.agent_algo)
+        except ValueError as e:
+            raise SystemExit(str(e)) from None
     env = make_env(args.task, delay=args.delay, episode_length=args.episode_length)
 
     print(f"[utility_jax] task={args.task} delay={args.delay} T={args.episode_length} "
           f"preset={preset} ({jax.default_backend()}: {jax.devices()[0].device_kind}) "
           f"seeds={args.seeds} -> {run_dir}")
-    print(f"[utility_jax] agent: SAC {cfg.total_env_steps} env steps, {cfg.num_envs} envs, "
-          f"G={cfg.grad_updates_per_step}, batch {cfg.batch_size}, {cfg.num_chunks} chunks")
+    sizes = (f"G={cfg.grad_updates_per_step}, batch {cfg.batch_size}"
+             if hasattr(cfg, "grad_updates_per_step") else
+             f"unroll {cfg.unroll_length}, {cfg.num_minibatches} minibatches x "
+             f"{cfg.update_epochs} epochs")
+    print(f"[utility_jax] agent: {args.agent_algo.upper()} {cfg.total_env_steps} env steps, "
+          f"{cfg.num_envs} envs, {sizes}, {cfg.num_chunks} chunks")
     run_dir.mkdir(parents=True, exist_ok=True)
     if args.resume is None:
         (run_dir / "config.json").write_text(json.dumps(_config_record(args, preset, cfg),
                                                         indent=1))
 
     # Stage: agent ------------------------------------------------------------------------
-    sac = SAC(cfg, env)
+    agent = make_agent(args.agent_algo, env, cfg)
     t0 = time.perf_counter()
-    ts, _, timing = run_sac(sac, run_dir / "agent", seed=args.seed, seeds=args.seeds,
-                            checkpoint_every=args.checkpoint_every,
-                            stop_after_chunks=args.stop_after_chunks, progress=args.progress,
-                            desc=f"agent ({args.task})")
+    ts, _, timing = run_agent(agent, run_dir / "agent", seed=args.seed, seeds=args.seeds,
+                              checkpoint_every=args.checkpoint_every,
+                              stop_after_chunks=args.stop_after_chunks, progress=args.progress,
+                              desc=f"agent ({args.agent_algo}, {args.task})")
     t_agent = time.perf_counter() - t0
     if args.stop_after_chunks is not None and args.stop_after_chunks < cfg.num_chunks:
         print(f"[utility_jax] stopped after {args.stop_after_chunks} chunks; continue with "
@@ -176,7 +195,8 @@ def main(argv: list[str] | None = None) -> Path:
 
     # Stage: evaluate ---------------------------------------------------------------------
     keys = jax.random.split(jax.random.PRNGKey(10_000 + args.seed), args.seeds)
-    ev = jax.device_get(jax.jit(jax.vmap(sac.evaluate))(ts.params.actor, keys))
+    ev = jax.device_get(jax.jit(jax.vmap(lambda t, k: agent.evaluate(actor_params(agent, t), k)))(
+        ts, keys))
     evaluation = {"per_seed_eval_return": ev["eval_return"].tolist(),
                   "mean": float(ev["eval_return"].mean()), "std": float(ev["eval_return"].std()),
                   "episodes_per_seed": cfg.eval_episodes, "agent_wall_s": t_agent,
@@ -189,22 +209,24 @@ def main(argv: list[str] | None = None) -> Path:
     if args.agent_only:
         summary = ["# utility_jax run", "", f"- task: {args.task} (delay {args.delay}, "
                    f"T={args.episode_length}), preset {preset}, seeds {args.seeds}",
-                   f"- agent (SAC) ground-truth return: {evaluation['mean']:.2f} ± "
+                   f"- agent ({args.agent_algo.upper()}) ground-truth return: "
+                   f"{evaluation['mean']:.2f} ± "
                    f"{evaluation['std']:.2f}", "- --agent-only: explain/improve not run", ""]
         (run_dir / "report.md").write_text("\n".join(summary))
         print(f"[utility_jax] wrote {run_dir}/report.md")
         return run_dir
 
     # Stages: explain -> methods -> report ----------------------------------------------
-    from utility_jax.pipeline import PipelineConfig, check_methods, run_after_agent
+    from utility_jax.pipeline import PipelineConfig, run_after_agent
     from utility_jax.presets import improve_preset
     from utility_jax.report.pipeline_report import write_report
 
     icfg = improve_preset(preset)
     icfg.validate()
     pcfg = PipelineConfig(agent=cfg, explain_preset=preset, improve=icfg,
-                          budget_fraction=args.budget_fraction, methods=check_methods(args.methods),
-                          method_preset=preset)
+                          budget_fraction=args.budget_fraction,
+                          methods=check_methods(args.methods, args.agent_algo),
+                          agent_algo=args.agent_algo, method_preset=preset)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,
                           progress=args.progress, checkpoint_every=args.checkpoint_every)
     summary = {"task": args.task, "delay": args.delay, "episode_length": args.episode_length,
