@@ -251,3 +251,32 @@ def test_checkpoint_of_4_devices_resumes_on_other_device_counts(cross, name, dev
     r = cross[name]
     assert r["devices"] == devices and r["chunks"] == [1]
     assert r["ints_exact"] and r["close"]
+
+
+RUN_CLI = textwrap.dedent(r"""
+    import json, sys
+    from pathlib import Path
+
+    from utility_jax import run
+
+    out = Path(sys.argv[1])
+    base = ["--task", "point_mass", "--delay", "5", "--episode-length", "10", "--preset", "tiny",
+            "--no-progress", "--agent-only", "--seeds", "4", "--out", str(out)]
+    res = {}
+    for devices in (1, 4):
+        d = run.main(base + ["--name", f"dev{devices}", "--devices", str(devices)])
+        ev = json.loads((d / "agent" / "evaluation.json").read_text())
+        res[str(devices)] = ev["per_seed_eval_return"]
+    try:
+        run.main(base + ["--name", "bad", "--devices", "3"])
+        res["bad"] = None
+    except SystemExit as e:
+        res["bad"] = str(e)
+    print("RESULT " + json.dumps(res))
+""")
+
+
+def test_run_devices_flag_shards_the_cli_sweep_with_the_same_results(tmp_path):
+    res = _run(RUN_CLI, 4, tmp_path)
+    assert res["1"] == pytest.approx(res["4"], rel=1e-4, abs=1e-4)
+    assert res["bad"] is not None and "--seeds" in res["bad"]

@@ -208,7 +208,8 @@ def _rice_constraint_context(env, cfg: PipelineConfig, run_dir: Path, ts, agent:
 
 
 def _run_baseline(env, cfg: PipelineConfig, ccfg: SACConfig, method: str, ts, out_dir: Path, *,
-                  seed: int, seeds: int, checkpoint_every: int, progress: bool, log) -> None:
+                  seed: int, seeds: int, checkpoint_every: int, progress: bool, log,
+                  mesh=None) -> None:
     """Run (or resume) a baseline that fine-tunes the agent's whole state (RICE, SIL, LIR)."""
     from utility_jax.baselines import BudgetConfig, make_improver, method_config
 
@@ -222,14 +223,17 @@ def _run_baseline(env, cfg: PipelineConfig, ccfg: SACConfig, method: str, ts, ou
     chunk = jax.jit(jax.vmap(lambda st, h: imp.chunk(st, h, mhp)), donate_argnums=(0,))
     run_chunks(init, lambda st, h, a: chunk(st, h), budget.num_chunks, out_dir, seed=seed,
                seeds=seeds, hps=sweep_hparams(SACHParams(), seeds), context=ts,
-               checkpoint_every=checkpoint_every, progress=progress, desc=METHOD_LABELS[method])
+               checkpoint_every=checkpoint_every, progress=progress, desc=METHOD_LABELS[method],
+               mesh=mesh)
 
 
 def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, seeds: int,
-                    progress: bool = True, checkpoint_every: int = 1, log=print) -> dict:
+                    progress: bool = True, checkpoint_every: int = 1, log=print,
+                    mesh=None) -> dict:
     """Run (or resume) the stages after the agent, given the agent's batched final state `ts`:
     the explanation (when a method needs it), then each of ``cfg.methods`` in turn, then the
-    report data. Returns {"summary": ..., "figures": [...]} for report.md / report.json.
+    report data. With a ``mesh`` the seed axis of every vmapped stage is sharded over its
+    devices. Returns {"summary": ..., "figures": [...]} for report.md / report.json.
     """
     from utility_jax.explain.cost import cost_fn
     from utility_jax.explain.irl import apply_reward
@@ -288,7 +292,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
             run_chunks(jax.jit(jax.vmap(improver.init)),
                        jax.jit(jax.vmap(improver.chunk), donate_argnums=(0,)),
                        icfg.num_chunks, out_dir, seed=seed, seeds=seeds, hps=hps, context=ctx,
-                       checkpoint_every=checkpoint_every, progress=progress, desc=label)
+                       checkpoint_every=checkpoint_every, progress=progress, desc=label, mesh=mesh)
         elif method == "sac":
             cont = make_agent(cfg.agent_algo, env, ccfg)
             log(f"[utility_jax] {label}: {ccfg.num_chunks * ccfg.steps_per_env_chunk} env steps "
@@ -299,10 +303,10 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
                                         in_axes=(0, 0, None)), donate_argnums=(0,)),
                        ccfg.num_chunks, out_dir, seed=seed, seeds=seeds,
                        hps=sweep_hparams(default_hparams(cont), seeds), context=None,
-                       checkpoint_every=checkpoint_every, progress=progress, desc=label)
+                       checkpoint_every=checkpoint_every, progress=progress, desc=label, mesh=mesh)
         else:
             _run_baseline(env, cfg, ccfg, method, ts, out_dir, seed=seed, seeds=seeds,
-                          checkpoint_every=checkpoint_every, progress=progress, log=log)
+                          checkpoint_every=checkpoint_every, progress=progress, log=log, mesh=mesh)
         walls[method] = time.perf_counter() - t
         records[label] = read_jsonl(out_dir / "metrics.jsonl")
         for r in records[label]:
@@ -334,7 +338,10 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
                                           e.cost_params) for e in explanations])
             hps0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32),
                                                                      (seeds,)), ImproveHParams())
-            tmpl = jax.eval_shape(jax.vmap(imp0.init), seed_keys(seed, seeds), hps0, ctx0)
+            from utility_jax.sharding import placed_like
+
+            tmpl = placed_like(jax.eval_shape(jax.vmap(imp0.init), seed_keys(seed, seeds), hps0,
+                                              ctx0), None)
             st = restore_checkpoint(latest_checkpoint(run_dir / method_dir(m0) / "checkpoints"),
                                     tmpl)
             pol = ex0.pi_hat(deterministic=True)

@@ -49,6 +49,8 @@ class RunArgs:
     """Number of seeds, vmapped in one compiled program."""
     seed: int = 0
     """First seed; seed i of the sweep uses PRNGKey(seed + i)."""
+    devices: Optional[int] = None
+    """Local devices to shard the seed axis over (default: the most that divide --seeds)."""
     total_env_steps: Optional[int] = None
     """Override the preset's agent budget in env steps (random warm-up included)."""
     num_envs: Optional[int] = None
@@ -164,11 +166,19 @@ def main(argv: list[str] | None = None) -> Path:
             check_methods(args.methods, args.agent_algo)
         except ValueError as e:
             raise SystemExit(str(e)) from None
+    from utility_jax.sharding import seed_mesh
+
+    try:
+        mesh = seed_mesh(args.devices, seeds=args.seeds)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+    n_dev = len(mesh.devices.flat)
+    mesh = mesh if n_dev > 1 else None  # one device: the plain, unsharded programs
     env = make_env(args.task, delay=args.delay, episode_length=args.episode_length)
 
     print(f"[utility_jax] task={args.task} delay={args.delay} T={args.episode_length} "
           f"preset={preset} ({jax.default_backend()}: {jax.devices()[0].device_kind}) "
-          f"seeds={args.seeds} -> {run_dir}")
+          f"seeds={args.seeds} on {n_dev} device(s) -> {run_dir}")
     sizes = (f"G={cfg.grad_updates_per_step}, batch {cfg.batch_size}"
              if hasattr(cfg, "grad_updates_per_step") else
              f"unroll {cfg.unroll_length}, {cfg.num_minibatches} minibatches x "
@@ -186,7 +196,7 @@ def main(argv: list[str] | None = None) -> Path:
     ts, _, timing = run_agent(agent, run_dir / "agent", seed=args.seed, seeds=args.seeds,
                               checkpoint_every=args.checkpoint_every,
                               stop_after_chunks=args.stop_after_chunks, progress=args.progress,
-                              desc=f"agent ({args.agent_algo}, {args.task})")
+                              desc=f"agent ({args.agent_algo}, {args.task})", mesh=mesh)
     t_agent = time.perf_counter() - t0
     if args.stop_after_chunks is not None and args.stop_after_chunks < cfg.num_chunks:
         print(f"[utility_jax] stopped after {args.stop_after_chunks} chunks; continue with "
@@ -228,7 +238,8 @@ def main(argv: list[str] | None = None) -> Path:
                           methods=check_methods(args.methods, args.agent_algo),
                           agent_algo=args.agent_algo, method_preset=preset)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,
-                          progress=args.progress, checkpoint_every=args.checkpoint_every)
+                          progress=args.progress, checkpoint_every=args.checkpoint_every,
+                          mesh=mesh)
     summary = {"task": args.task, "delay": args.delay, "episode_length": args.episode_length,
                "preset": preset, "seeds": args.seeds, "device": jax.devices()[0].device_kind,
                **out["summary"]}

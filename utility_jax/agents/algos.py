@@ -101,14 +101,16 @@ def run_agent(
     stop_after_chunks: int | None = None,
     progress: bool = True,
     desc: str = "agent",
+    mesh=None,
 ):
     """``run_sac`` for any base agent: train ``seeds`` vmapped runs with metrics.jsonl and
-    resumable whole-state checkpoints under out_dir. Returns (batched state, records, timing)."""
+    resumable whole-state checkpoints under out_dir; with a ``mesh`` the seed axis is sharded over
+    its devices. Returns (batched state, records, timing)."""
     hp = default_hparams(agent) if hp is None else hp
     rps = None if reward_params is None else jax.tree_util.tree_map(
         lambda x: jnp.broadcast_to(x, (seeds,) + jnp.shape(x)), reward_params)
-    init, chunk = compile_sweep(agent)
+    init, chunk = compile_sweep(agent, mesh)
     return run_chunks(lambda k, h, c: init(k, h), chunk, agent.cfg.num_chunks, out_dir, seed=seed,
                       seeds=seeds, hps=sweep_hparams(hp, seeds), context=rps,
                       checkpoint_every=checkpoint_every, stop_after_chunks=stop_after_chunks,
-                      progress=progress, desc=desc)
+                      progress=progress, desc=desc, mesh=mesh)
