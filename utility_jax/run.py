@@ -60,6 +60,9 @@ class RunArgs:
     steps_per_chunk: Optional[int] = None
     """Override the preset's train steps per jitted chunk (one eval/checkpoint per chunk; SAC,
     TD3)."""
+    improve_chunks: Optional[int] = None
+    """Override the preset's improvement budget as a number of chunks (each chunk is the same
+    number of env steps for every method, with one evaluation after it)."""
     out: Path = Path("runs")
     """Parent folder of new run directories."""
     name: Optional[str] = None
@@ -90,7 +93,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
     return {
         "task": args.task, "delay": args.delay, "episode_length": args.episode_length,
         "preset": preset, "seeds": args.seeds, "seed": args.seed, "methods": list(args.methods),
-        "agent_algo": args.agent_algo,
+        "agent_algo": args.agent_algo, "improve_chunks": args.improve_chunks,
         "budget_fraction": args.budget_fraction,
         "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
@@ -136,7 +139,8 @@ def main(argv: list[str] | None = None) -> Path:
 
     if args.resume is not None:
         saved = _check_resume(Path(args.resume), args)
-        for field in ("task", "delay", "episode_length", "seeds", "seed", "budget_fraction"):
+        for field in ("task", "delay", "episode_length", "seeds", "seed", "budget_fraction",
+                      "improve_chunks"):
             if field in saved:
                 setattr(args, field, saved[field])
         if "methods" not in args._explicit and "methods" in saved:
@@ -160,6 +164,8 @@ def main(argv: list[str] | None = None) -> Path:
         run_dir = args.out / (args.name or f"{args.task}-{preset}-{time.strftime('%Y%m%d-%H%M%S')}")
     if args.seeds < 1:
         raise SystemExit("--seeds must be >= 1")
+    if args.improve_chunks is not None and args.improve_chunks < 1:
+        raise SystemExit("--improve-chunks must be >= 1")
     cfg.validate()
     if not args.agent_only:
         try:
@@ -232,6 +238,10 @@ def main(argv: list[str] | None = None) -> Path:
     from utility_jax.report.pipeline_report import write_report
 
     icfg = improve_preset(preset)
+    if args.improve_chunks is not None:
+        per = icfg.sac.steps_per_chunk * icfg.env_steps_per_iteration
+        icfg = dataclasses.replace(icfg, sac=dataclasses.replace(
+            icfg.sac, total_env_steps=icfg.sac.learning_starts + args.improve_chunks * per))
     icfg.validate()
     pcfg = PipelineConfig(agent=cfg, explain_preset=preset, improve=icfg,
                           budget_fraction=args.budget_fraction,
