@@ -153,15 +153,28 @@ def bench_raw_env(env, base_env, num_envs, results, steps=200):
         results[name] = {"step_s": per, "env_steps_per_s": num_envs / per}
 
 
+def _shim_device_put_replicated(axis_name: str):
+    """Brax 0.14.2 calls jax.device_put_replicated, removed from current JAX. The shim stacks the
+    copies and passes them through an identity ``jax.pmap`` over Brax's axis name, so they carry
+    exactly the sharding of the outputs of Brax's pmapped training epoch. (With a ``device_put``
+    to one device, or a pmap over another axis name, the second epoch gets inputs of another
+    sharding than the first: it recompiles, and its training/sps includes the compile.)"""
+    if hasattr(jax, "device_put_replicated"):
+        return False
+
+    def device_put_replicated(x, devices):
+        stacked = jax.tree_util.tree_map(lambda v: jnp.stack([jnp.asarray(v)] * len(devices)), x)
+        return jax.pmap(lambda t: t, axis_name=axis_name, devices=list(devices))(stacked)
+    jax.device_put_replicated = device_put_replicated
+    return True
+
+
 def bench_brax_sac(base_env, cfg, results, epochs=4):
     """Brax 0.14.2 SAC at the same configuration, with a shim for the removed
-    jax.device_put_replicated (single device)."""
-    if not hasattr(jax, "device_put_replicated"):
-        def device_put_replicated(x, devices):
-            return jax.tree_util.tree_map(
-                lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices)), devices[0]), x)
-        jax.device_put_replicated = device_put_replicated
+    jax.device_put_replicated (see ``_shim_device_put_replicated``)."""
     from brax.training.agents.sac import train as brax_sac
+
+    _shim_device_put_replicated(getattr(brax_sac, "_PMAP_AXIS_NAME", "i"))
 
     sps = []
     walls = []
