@@ -40,7 +40,7 @@ def test_rice_cost_is_cmax_at_the_critical_pairs_and_zero_far_away():
 @pytest.mark.slow
 def test_run_methods_list_runs_each_method_and_reports_it(tmp_path):
     argv = ["--task", "point_mass", "--delay", "5", "--episode-length", "10", "--preset", "tiny",
-            "--no-progress", "--out", str(tmp_path), "--name", "m",
+            "--no-progress", "--out", str(tmp_path), "--name", "m", "--seeds", "2",
             "--methods", "sac", "lir", "rice-constraint"]
     d = run.main(argv)
     rep = json.loads((d / "report.json").read_text())
@@ -49,7 +49,11 @@ def test_run_methods_list_runs_each_method_and_reports_it(tmp_path):
     for sub in ("continued", "lir", "rice-constraint"):
         assert (d / sub / "metrics.jsonl").exists(), sub
     # RICE+constraint has its own budget (from RICE's cost), and ran no shaping (no shaping.png).
-    assert rep["method_budgets"]["rice-constraint"][0] >= 0.0
+    assert len(rep["method_budgets"]["rice-constraint"]) == 2
+    assert all(b >= 0.0 for b in rep["method_budgets"]["rice-constraint"])
+    assert all(len(v) == 2 for v in rep["final_returns_per_seed"].values())
+    for i in (0, 1):  # the vmapped explanation wrote one report per seed
+        assert (d / "explain" / f"seed{i}" / "explanation.json").exists()
     assert "shaping.png" not in (d / "report.md").read_text()
     assert set(rep["wall_ratio_vs_sac_continued"]) == {"LIR", "RICE+constraint"}
     # Resuming the finished run reruns nothing and reports the same numbers.

@@ -158,24 +158,29 @@ def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: in
     """The explanation of every seed's agent (loaded when already on disk). The agent is a black
     box: only its stochastic policy's actions on the demonstrations are used."""
     from utility_jax.agents.algos import actor_params, policy_fn
-    from utility_jax.explain import explain_preset, load_explanation, run_explanation
+    from utility_jax.explain import explain_preset, load_explanation, run_explanation_batched
 
     ecfg = dataclasses.replace(explain_preset(cfg.explain_preset), progress=progress)
     act = policy_fn(agent)
     actors = jax.vmap(lambda t: actor_params(agent, t))(ts)
-    explanations = []
-    for i in range(seeds):
-        out = run_dir / "explain" / f"seed{seed + i}"
-        actor = _index(actors, i)
+    outs = [run_dir / "explain" / f"seed{seed + i}" for i in range(seeds)]
+    explanations: list = [None] * seeds
+    for i, out in enumerate(outs):
         try:
-            ex = load_explanation(out, env, ecfg)
+            explanations[i] = load_explanation(out, env, ecfg)
             log(f"[utility_jax] explain seed {seed + i}: loaded from {out}")
-        except Exception:
-            log(f"[utility_jax] explain seed {seed + i}: demonstrations, ML-IRL, Monte-Carlo Q, "
-                "misleading pairs, cost")
-            policy = lambda obs, key, actor=actor: act(actor, obs, key)
-            ex = run_explanation(env, policy, ecfg, out, jax.random.PRNGKey(20_000 + seed + i))
-        explanations.append(ex)
+        except Exception:  # noqa: BLE001 - missing or partial: explain it again below
+            pass
+    todo = [i for i in range(seeds) if explanations[i] is None]
+    if todo:
+        log(f"[utility_jax] explain seed(s) {[seed + i for i in todo]} (vmapped): demonstrations, "
+            "ML-IRL, Monte-Carlo Q, misleading pairs, cost")
+        sel = actors if len(todo) == seeds else jax.tree_util.tree_map(
+            lambda x: x[jnp.asarray(todo)], actors)
+        keys = jnp.stack([jax.random.PRNGKey(20_000 + seed + i) for i in todo])
+        new = run_explanation_batched(env, act, sel, ecfg, [outs[i] for i in todo], keys)
+        for i, ex in zip(todo, new, strict=True):
+            explanations[i] = ex
     return explanations
 
 

@@ -6,7 +6,8 @@
 * ``misleading``: the misleading level l(s, a) over D and the top-K set C;
 * ``cost``: the cost c(s, a) on C and the estimator of J_c(pi);
 * ``report``: explanation.json, pictures and a viewer;
-* ``stage``: ``run_explanation(env, policy, cfg, out_dir, key) -> Explanation``.
+* ``stage``: ``run_explanation(env, policy, cfg, out_dir, key) -> Explanation`` and
+  ``run_explanation_batched`` (S agents at once, vmapped over the seeds).
 
 See docs/explain.md.
 """
@@ -73,6 +74,7 @@ from utility_jax.explain.stage import (
     explanation_template,
     load_explanation,
     run_explanation,
+    run_explanation_batched,
     save_explanation,
 )
 
@@ -125,6 +127,7 @@ __all__ = [
     "r_squared",
     "reward_objective",
     "run_explanation",
+    "run_explanation_batched",
     "sac_policy_fn",
     "save_explanation",
     "scaled_reward",

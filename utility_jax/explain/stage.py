@@ -1,19 +1,21 @@
 """The explanation stage: demonstrations -> ML-IRL -> Monte-Carlo Q -> misleading pairs -> cost -> report.
 
 ``run_explanation(env, policy, cfg, out_dir, key) -> Explanation`` is what the CLI's ``explain``
-stage calls. Each numerical step is one jitted program (compiled once); the only Python loop is the
-host loop over ML-IRL iterations (one jitted iteration each, with the state donated), which prints
-progress and writes ``irl_metrics.jsonl``. Wall times of the parts (compile included) are recorded
-in ``metrics["time_*"]``.
-"""
+stage calls; ``run_explanation_batched(env, policy_fn, actors, cfg, out_dirs, keys)`` explains S
+agents (actors stacked on a seed axis) at once, every program vmapped over the seeds. Each numerical
+step is one jitted program (compiled once); the only Python loop is the host loop over ML-IRL
+iterations (one jitted iteration each, with the state donated), which prints progress and writes
+``irl_metrics.jsonl``. Wall times of the parts (compile included; for all seeds of a batch) are
+recorded in ``metrics["time_*"]``, with ``metrics["batched_seeds"]`` the number of seeds."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import flax.struct
 import jax
@@ -22,7 +24,7 @@ import jax.numpy as jnp
 from utility_jax.agents.sac import SACNets
 from utility_jax.explain import report
 from utility_jax.explain.cost import CostConfig, CostHParams, CostParams, cost_return, make_cost
-from utility_jax.explain.demos import Demos, Policy, collect_demos, flatten_pairs
+from utility_jax.explain.demos import Demos, Policy, PolicyFn, collect_demos, flatten_pairs
 from utility_jax.explain.irl import (
     MLIRL,
     IRLConfig,
@@ -229,148 +231,255 @@ def _as_dict(x: Any) -> Any:
     return jax.device_get(x)
 
 
-def _floats(d: dict) -> dict:
-    return {k: float(v) for k, v in jax.device_get(d).items()}
-
-
 def _log(msg: str, on: bool) -> None:
     if on:
         print(f"[explain] {msg}", flush=True)
 
 
-def run_explanation(env, policy: Policy, cfg: ExplainConfig, out_dir, key: jax.Array,
-                    hp: ExplainHParams = ExplainHParams()) -> Explanation:
-    """Explain the black-box agent ``policy(obs[B, O], key) -> action[B, A]`` on ``env`` and write
-    the report into ``out_dir`` (see ``utility_jax.explain.report``). Returns the Explanation."""
+def _seed_map(f: Callable, in_axes: tuple, batched: bool) -> Callable:
+    """``f`` mapped over the leading seed axis of the arguments whose ``in_axes`` entry is 0 (the
+    others, ``None``, are shared by all seeds); every output gets the seed axis.
+
+    ``batched``: ``jax.vmap``. Otherwise the batch holds one seed, and ``f`` runs unbatched on it
+    (seed 0 sliced off, the axis put back on the outputs), i.e. exactly the single-seed program."""
+    if batched:
+        return jax.vmap(f, in_axes=in_axes)
+
+    def one(*args):
+        args = [a if ax is None else jax.tree_util.tree_map(lambda x: x[0], a)
+                for a, ax in zip(args, in_axes, strict=True)]
+        return jax.tree_util.tree_map(lambda x: x[None], f(*args))
+
+    return one
+
+
+def _seed(tree: Any, i: int) -> Any:
+    """Seed ``i`` of a pytree batched on a leading seed axis."""
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def _per_seed(d: dict, num_seeds: int) -> list[dict]:
+    """A dict of [S] arrays to S dicts of python floats (one device-to-host copy)."""
+    host = jax.device_get(d)
+    return [{k: float(v[i]) for k, v in host.items()} for i in range(num_seeds)]
+
+
+def _fmt(recs: list[dict], name: str, spec: str = ".2f") -> str:
+    """``name`` of every seed's record: ``1.23`` for one seed, ``[1.23, 4.56]`` for several."""
+    vals = [format(r[name], spec) for r in recs]
+    return vals[0] if len(vals) == 1 else "[" + ", ".join(vals) + "]"
+
+
+def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs: list,
+             keys: jax.Array, hp: ExplainHParams, batched: bool) -> list[Explanation]:
+    """The stage for S seeds (the leading axis of ``actors`` and ``keys``): every numerical step
+    is one jitted program for all seeds (``_seed_map``), then one report per seed."""
     cfg.validate()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    k_demo, k_irl, k_eval, k_mc, k_q, k_mis, k_fid = jax.random.split(key, 7)
+    S = len(out_dirs)
+    outs = [Path(o) for o in out_dirs]
+    for o in outs:
+        o.mkdir(parents=True, exist_ok=True)
+    sm = lambda f, *in_axes: jax.jit(_seed_map(f, in_axes, batched))
+    k_demo, k_irl, k_eval, k_mc, k_q, k_mis, k_fid = sm(
+        lambda k: tuple(jax.random.split(k, 7)), 0)(keys)
     times: dict[str, float] = {}
     t_all = time.perf_counter()
 
     # ---- demonstrations ----------------------------------------------------------------------
     t = time.perf_counter()
-    demos: Demos = jax.block_until_ready(
-        jax.jit(lambda k: collect_demos(env, policy, k, cfg.num_demos))(k_demo))
+    demos: Demos = jax.block_until_ready(sm(
+        lambda a, k: collect_demos(env, lambda o, kk: policy_fn(a, o, kk), k, cfg.num_demos),
+        0, 0)(actors, k_demo))
     times["time_demos_s"] = time.perf_counter() - t
-    _log(f"{cfg.num_demos} demonstrations, mean return {float(demos.returns().mean()):.2f}",
-         cfg.progress)
+    demo_returns = _per_seed({"r": jnp.sum(demos.dense_reward * demos.valid, axis=-1).mean(-1)}, S)
+    _log(f"{cfg.num_demos} demonstrations, mean return {_fmt(demo_returns, 'r')}", cfg.progress)
 
     # ---- high level: ML-IRL ------------------------------------------------------------------
     t = time.perf_counter()
     irl = MLIRL(cfg.irl, env)
-    st = jax.jit(irl.init)(k_irl, demos, hp.irl)
-    step = jax.jit(irl.iteration, donate_argnums=(0,))
-    history: list[dict] = []
-    metrics_path = out / "irl_metrics.jsonl"
+    st = sm(irl.init, 0, 0, None)(k_irl, demos, hp.irl)
+    step = jax.jit(_seed_map(irl.iteration, (0, 0, None), batched), donate_argnums=(0,))
+    histories: list[list[dict]] = [[] for _ in range(S)]
     n_it = irl.num_iterations
-    with metrics_path.open("w") as f:
+    with contextlib.ExitStack() as stack:
+        files = [stack.enter_context((o / "irl_metrics.jsonl").open("w")) for o in outs]
         for i in range(n_it):
             st, m = step(st, demos, hp.irl)
-            rec = _floats(m)
-            history.append(rec)
-            f.write(json.dumps(rec) + "\n")
+            recs = _per_seed(m, S)
+            for f, hist, rec in zip(files, histories, recs, strict=True):
+                hist.append(rec)
+                f.write(json.dumps(rec) + "\n")
             if cfg.progress and (i + 1) % max(1, n_it // 10) == 0:
-                _log(f"ML-IRL {i + 1}/{n_it}: pi_hat return {rec['eval_return']:.2f} "
-                     f"(stochastic {rec['pi_hat_return_stochastic']:.2f}), "
-                     f"J {rec['irl_objective']:.3f}, {time.perf_counter() - t:.0f}s", True)
-    imitation = _floats(jax.jit(irl.imitation_metrics)(st, demos, k_eval))
-    scale = jax.jit(irl.reward_scale)(st, demos)
+                _log(f"ML-IRL {i + 1}/{n_it}: pi_hat return {_fmt(recs, 'eval_return')} "
+                     f"(stochastic {_fmt(recs, 'pi_hat_return_stochastic')}), "
+                     f"J {_fmt(recs, 'irl_objective', '.3f')}, {time.perf_counter() - t:.0f}s", True)
+    imitation = _per_seed(sm(irl.imitation_metrics, 0, 0, 0)(st, demos, k_eval), S)
+    scale = sm(irl.reward_scale, 0, 0)(st, demos)
     actor = st.sac.params.actor
     times["time_irl_s"] = time.perf_counter() - t
-    _log(f"imitation: agent {imitation['agent_return']:.2f}, pi_hat {imitation['pi_hat_return']:.2f}, "
-         f"log-lik {imitation['log_likelihood']:.3f}, action error {imitation['action_error']:.3f}",
-         cfg.progress)
+    _log(f"imitation: agent {_fmt(imitation, 'agent_return')}, pi_hat "
+         f"{_fmt(imitation, 'pi_hat_return')}, log-lik {_fmt(imitation, 'log_likelihood', '.3f')}, "
+         f"action error {_fmt(imitation, 'action_error', '.3f')}", cfg.progress)
 
     # ---- low level: Monte-Carlo Q, regression, misleading level ------------------------------
     pf = irl.policy_fn()
     t = time.perf_counter()
-    data = jax.block_until_ready(jax.jit(
-        lambda p, d, k: build_regression_set(env, pf, p, d, k, cfg.mc))(actor, demos, k_mc))
+    data = jax.block_until_ready(sm(
+        lambda p, d, k: build_regression_set(env, pf, p, d, k, cfg.mc), 0, 0, 0)(actor, demos, k_mc))
     times["time_mc_rollouts_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    q_params, q_metrics = jax.jit(lambda d, k, h: fit_q(d, k, cfg.mc, h))(data, k_q, hp.mc)
-    q_metrics = _floats(q_metrics)
+    q_params, q_metrics = sm(lambda d, k, h: fit_q(d, k, cfg.mc, h), 0, 0, None)(data, k_q, hp.mc)
+    q_metrics = _per_seed(q_metrics, S)
     times["time_q_fit_s"] = time.perf_counter() - t
-    _log(f"Q_omega: held-out R^2 {q_metrics['q_r2_heldout']:.3f} "
-         f"(noise ceiling {q_metrics['q_r2_ceiling_heldout']:.3f})", cfg.progress)
+    _log(f"Q_omega: held-out R^2 {_fmt(q_metrics, 'q_r2_heldout', '.3f')} "
+         f"(noise ceiling {_fmt(q_metrics, 'q_r2_ceiling_heldout', '.3f')})", cfg.progress)
 
     t = time.perf_counter()
     q_net = QNet(tuple(cfg.mc.q_hidden))
-    flat = flatten_pairs(demos)
-    T = demos.length
-    flat["feat"] = q_features(env, demos.states, cfg.mc).reshape(demos.num_trajectories * T, -1)
+    T = int(demos.obs.shape[-2])
 
-    def low_level(qp, a, fl, k, h_mis, h_cost):
-        lv = misleading_level(q_net.apply, qp, fl["obs"], fl["action"], fl["feat"], k, pf, a,
+    def low_level(qp, a, d: Demos, k, h_mis, h_cost):
+        m_demos = d.num_trajectories
+        fl = flatten_pairs(d)
+        feat = q_features(env, d.states, cfg.mc).reshape(m_demos * T, -1)
+        lv = misleading_level(q_net.apply, qp, fl["obs"], fl["action"], feat, k, pf, a,
                               cfg.misleading, h_mis)
         pairs = top_k_pairs(lv, fl["obs"], fl["action"], fl["valid"], T, cfg.misleading.top_k)
         cost = make_cost(pairs.obs, pairs.action, pairs.ok, fl["obs"], fl["action"], fl["valid"],
                          cfg.cost, h_cost)
-        return lv, pairs, cost
+        level = (lv.level * fl["valid"]).reshape(m_demos, T)
+        vl = fl["valid"] > 0
+        n_valid = jnp.sum(vl)
+        stats = dict(
+            level_mean=jnp.sum(jnp.where(vl, lv.level, 0.0)) / n_valid,
+            level_median=jnp.nanmedian(jnp.where(vl, lv.level, jnp.nan)),
+            level_max=jnp.max(jnp.where(vl, lv.level, -jnp.inf)),
+            level_topk_min=jnp.min(jnp.where(pairs.ok > 0, pairs.level, jnp.inf)),
+            fraction_misleading=jnp.sum(vl & (lv.level > 0)) / n_valid,
+            cost_bandwidth=cost.bandwidth,
+            cost_return_demos=cost_return(cost, d.obs, d.action, d.step, cfg.mc.discount, d.valid))
+        return pairs, cost, level, stats
 
-    lv, pairs, cost = jax.jit(low_level)(q_params, actor, flat, k_mis, hp.misleading, hp.cost)
-    level = (lv.level * flat["valid"]).reshape(demos.num_trajectories, T)
-    jc_demo = cost_return(cost, demos.obs, demos.action, demos.step, cfg.mc.discount, demos.valid)
+    pairs, cost, level, low = sm(low_level, 0, 0, 0, 0, None, None)(
+        q_params, actor, demos, k_mis, hp.misleading, hp.cost)
+    low_metrics = _per_seed(low, S)
     times["time_misleading_s"] = time.perf_counter() - t
-    vl = flat["valid"] > 0
-    lvals = lv.level[vl]
-    low_metrics = _floats(dict(
-        level_mean=lvals.mean(), level_median=jnp.median(lvals), level_max=lvals.max(),
-        level_topk_min=jnp.min(jnp.where(pairs.ok > 0, pairs.level, jnp.inf)),
-        fraction_misleading=jnp.mean(lvals > 0), cost_bandwidth=cost.bandwidth,
-        cost_return_demos=jc_demo,
-    ))
 
-    fid_pairs = None
+    fid_pairs: list[dict | None] = [None] * S
     if cfg.fidelity_rollouts > 0:
         t = time.perf_counter()
-        fid = jax.jit(lambda a, d, p, k: fidelity_check(
+        fid = sm(lambda a, d, p, k: fidelity_check(
             env, pf, a, d, p.traj, p.step, p.action, p.best_action, p.ok, k,
-            cfg.fidelity_rollouts, cfg.mc.discount, cfg.mc.reward, cfg.mc.rollout_batch))(
-            actor, demos, pairs, k_fid)
-        fid_pairs = {"q_mc_action": fid.pop("q_mc_action"), "q_mc_best": fid.pop("q_mc_best")}
-        low_metrics.update(_floats(fid))
+            cfg.fidelity_rollouts, cfg.mc.discount, cfg.mc.reward, cfg.mc.rollout_batch),
+            0, 0, 0, 0)(actor, demos, pairs, k_fid)
+        per_pair = jax.device_get({k: fid.pop(k) for k in ("q_mc_action", "q_mc_best")})
+        fid_pairs = [_seed(per_pair, i) for i in range(S)]
+        for lm, fm in zip(low_metrics, _per_seed(fid, S), strict=True):
+            lm.update(fm)
         times["time_fidelity_s"] = time.perf_counter() - t
 
     # ---- report ------------------------------------------------------------------------------
     t = time.perf_counter()
-    r_hat_raw = apply_reward(irl.net, st.reward_params, demos.obs, demos.action)
-    r_hat_scaled = scale.scale * r_hat_raw + scale.shift
-    metrics: dict[str, Any] = {}
-    metrics.update(imitation)
-    metrics.update(q_metrics)
-    metrics.update(low_metrics)
-    metrics.update(reward_scale=float(scale.scale), reward_shift=float(scale.shift),
-                   irl_iterations=n_it, irl_env_steps=int(cfg.irl.sac.total_env_steps),
-                   mc_rollouts=int(cfg.mc.num_pairs * cfg.mc.num_rollouts),
-                   mc_env_steps=int(cfg.mc.num_pairs * cfg.mc.num_rollouts * T))
-    report.plot_rewards(out / "rewards.png", demos, r_hat_scaled, pairs)
-    report.plot_levels(out / "misleading.png", level, demos.valid, pairs)
-    report.plot_trajectories(out / "trajectories.png", env, demos, pairs,
-                             velocity_actions=getattr(env, "task", "") == "point_mass")
-    report.plot_irl_curve(out / "irl_curve.png", history, imitation["agent_return"])
-    viewer = False
-    if cfg.viewer:
-        try:
-            viewer = report.write_viewer(out / "demo_viewer.html", env, demos, pairs)
-        except Exception as e:  # noqa: BLE001 - the viewer is optional; the report must not fail
-            metrics["viewer_error"] = repr(e)
-            _log(f"demo viewer not written: {e!r}", cfg.progress)
+    r_hat_scaled = sm(lambda rp, sc, d: sc.scale * apply_reward(irl.net, rp, d.obs, d.action)
+                      + sc.shift, 0, 0, 0)(st.reward_params, scale, demos)
+    batch = Explanation(reward_params=st.reward_params, reward_scale=scale, actor_params=actor,
+                        q_params=q_params, pairs=pairs, cost_params=cost, level=level,
+                        reward_net=irl.net, sac_nets=irl.sac.nets, q_net=q_net)
+    exs, all_metrics = [], []
+    for i, out in enumerate(outs):
+        ex, d_i, r_i = _seed(batch, i), _seed(demos, i), r_hat_scaled[i]
+        metrics: dict[str, Any] = {}
+        metrics.update(imitation[i])
+        metrics.update(q_metrics[i])
+        metrics.update(low_metrics[i])
+        metrics.update(reward_scale=float(ex.reward_scale.scale),
+                       reward_shift=float(ex.reward_scale.shift),
+                       irl_iterations=n_it, irl_env_steps=int(cfg.irl.sac.total_env_steps),
+                       mc_rollouts=int(cfg.mc.num_pairs * cfg.mc.num_rollouts),
+                       mc_env_steps=int(cfg.mc.num_pairs * cfg.mc.num_rollouts * T))
+        metrics["viewer_written"] = _plot_report(out, env, cfg, d_i, r_i, ex, histories[i],
+                                                 metrics)
+        exs.append(ex)
+        all_metrics.append(metrics)
     times["time_report_s"] = time.perf_counter() - t
     times["time_total_s"] = time.perf_counter() - t_all
-    metrics.update(times)
-    metrics["viewer_written"] = viewer
-    report.write_explanation_json(
-        out / "explanation.json", task=str(getattr(env, "task", "?")), pairs=pairs, demos=demos,
-        r_hat_scaled=r_hat_scaled, metrics=metrics, reward_scale=scale, cost_params=cost,
-        config={"explain": dataclasses.asdict(cfg), "hparams": _as_dict(hp)},
-        pair_extras=None if fid_pairs is None else jax.device_get(fid_pairs))
-    ex = Explanation(reward_params=st.reward_params, reward_scale=scale, actor_params=actor,
-                     q_params=q_params, pairs=pairs, cost_params=cost, level=level,
-                     reward_net=irl.net, sac_nets=irl.sac.nets, q_net=q_net, metrics=metrics)
-    save_explanation(out, ex)
-    _log(f"wrote {out}/explanation.json, pictures and {STATE_DIR}/ in "
+    for i, (out, ex, metrics) in enumerate(zip(outs, exs, all_metrics, strict=True)):
+        metrics.update(times)
+        metrics["batched_seeds"] = S
+        report.write_explanation_json(
+            out / "explanation.json", task=str(getattr(env, "task", "?")), pairs=ex.pairs,
+            demos=_seed(demos, i), r_hat_scaled=r_hat_scaled[i], metrics=metrics,
+            reward_scale=ex.reward_scale, cost_params=ex.cost_params,
+            config={"explain": dataclasses.asdict(cfg), "hparams": _as_dict(hp)},
+            pair_extras=fid_pairs[i])
+        exs[i] = ex.replace(metrics=metrics)
+        save_explanation(out, exs[i])
+    where = outs[0] if S == 1 else f"{S} folders ({outs[0]}, ...)"
+    _log(f"wrote {where}: explanation.json, pictures and {STATE_DIR}/ in "
          f"{time.perf_counter() - t_all:.1f}s", cfg.progress)
-    return ex
+    return exs
+
+
+def _plot_report(out: Path, env, cfg: ExplainConfig, demos: Demos, r_hat_scaled, ex: Explanation,
+                 history: list[dict], metrics: dict) -> bool:
+    """The pictures (and the optional viewer) of one seed's explanation; True if the viewer was
+    written (a viewer failure is recorded in ``metrics["viewer_error"]``)."""
+    report.plot_rewards(out / "rewards.png", demos, r_hat_scaled, ex.pairs)
+    report.plot_levels(out / "misleading.png", ex.level, demos.valid, ex.pairs)
+    report.plot_trajectories(out / "trajectories.png", env, demos, ex.pairs,
+                             velocity_actions=getattr(env, "task", "") == "point_mass")
+    report.plot_irl_curve(out / "irl_curve.png", history, metrics["agent_return"])
+    if not cfg.viewer:
+        return False
+    try:
+        return report.write_viewer(out / "demo_viewer.html", env, demos, ex.pairs)
+    except Exception as e:  # noqa: BLE001 - the viewer is optional; the report must not fail
+        metrics["viewer_error"] = repr(e)
+        _log(f"demo viewer not written: {e!r}", cfg.progress)
+        return False
+
+
+def run_explanation(env, policy: Policy, cfg: ExplainConfig, out_dir, key: jax.Array,
+                    hp: ExplainHParams = ExplainHParams()) -> Explanation:
+    """Explain the black-box agent ``policy(obs[B, O], key) -> action[B, A]`` on ``env`` and write
+    the report into ``out_dir`` (see ``utility_jax.explain.report``). Returns the Explanation.
+
+    The single-seed case of :func:`run_explanation_batched` (same code, the programs unbatched)."""
+    return _explain(env, lambda _actor, obs, k: policy(obs, k), jnp.zeros((1,)), cfg, [out_dir],
+                    key[None], hp, batched=False)[0]
+
+
+def run_explanation_batched(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig,
+                            out_dirs: list, keys: jax.Array,
+                            hp: ExplainHParams = ExplainHParams()) -> list[Explanation]:
+    """:func:`run_explanation` for S agents at once, vmapped over the seed axis.
+
+    Args:
+      env: the env (one, shared by all seeds).
+      policy_fn: the agent's parameterised black-box policy ``policy_fn(actor, obs[B, O], key) ->
+        action[B, A]``; seed i's agent is ``policy(obs, key) = policy_fn(actor_i, obs, key)``.
+      actors: the per-seed actor parameters, stacked on a leading seed axis of size S.
+      cfg: the stage's configuration (shared).
+      out_dirs: S output folders, one report each (as ``run_explanation`` writes it).
+      keys: [S] PRNG keys (e.g. ``jnp.stack([jax.random.PRNGKey(k) for k in ...])``).
+      hp: the sweepable scalars (shared).
+
+    Every numerical step (demonstrations, ML-IRL init and each iteration, imitation metrics,
+    reward scale, the Monte-Carlo regression set, the Q regression, the misleading level / top-K /
+    cost, J_c on D, the optional fidelity check) is one ``jax.vmap``-ed jitted program for all
+    seeds, compiled once; ML-IRL stays a host loop over iterations. Seed i's Explanation equals
+    ``run_explanation(env, partial(policy_fn, actor_i), cfg, out_dirs[i], keys[i], hp)`` up to
+    float rounding. The ``time_*_s`` metrics are for the whole batch (``batched_seeds`` = S).
+    Returns the S Explanations.
+    """
+    S = len(out_dirs)
+    if S < 1:
+        raise ValueError("run_explanation_batched needs at least one output folder")
+    if len({str(Path(o).resolve()) for o in out_dirs}) != S:
+        raise ValueError(f"out_dirs must be {S} distinct folders, got {list(map(str, out_dirs))}")
+    lead = {int(x.shape[0]) for x in jax.tree_util.tree_leaves(actors)}
+    keys = keys if isinstance(keys, jax.Array) else jnp.asarray(keys)
+    if lead != {S} or keys.shape[0] != S:
+        raise ValueError(f"{S} out_dirs, but actors have leading axes {sorted(lead)} and keys "
+                         f"{keys.shape[0]}: stack one actor and one key per seed")
+    return _explain(env, policy_fn, actors, cfg, out_dirs, keys, hp, batched=True)
