@@ -16,7 +16,7 @@ run: install
 	$(BIN)/python -m utility_jax.run --task ant
 
 test: install
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -x --durations=15
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -x -n 2 --dist loadfile --durations=15
 
 test-fast: install
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -m "not slow"
