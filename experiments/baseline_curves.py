@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import subprocess
 import time
 from pathlib import Path
 
@@ -22,19 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except Exception:
-        return "unknown"
-
-
 def run_setting(task, delay, seeds, env_steps, preset, out: Path) -> dict:
     from utility_jax.agents.sac import SACHParams
     from utility_jax.agents.train import SAC, sweep_hparams
     from utility_jax.envs import make_env
     from utility_jax.presets import AGENT_PRESETS
+    from utility_jax.report.metrics import git_commit
 
     base = AGENT_PRESETS[preset]
     per_chunk = base.steps_per_env_chunk
@@ -63,7 +55,7 @@ def run_setting(task, delay, seeds, env_steps, preset, out: Path) -> dict:
         final = m["eval_return"][:, -1]
         res = {
             "task": task, "delay": delay, "episode_length": 100, "seeds": list(range(seeds)),
-            "config": dataclasses.asdict(cfg), "preset": preset, "commit": _commit(),
+            "config": dataclasses.asdict(cfg), "preset": preset, "commit": git_commit(),
             "device": jax.devices()[0].device_kind, "jax": jax.__version__,
             "compile_s": t_compile, "wall_s": wall, "chunks_done": i + 1,
             "complete": i + 1 == cfg.num_chunks,

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -48,14 +47,6 @@ TABLES = {
 """Rendered tables: setting and method columns (the SAC agent column is always first)."""
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except Exception:
-        return "unknown"
-
-
 def results_path(out: Path, setting: str, task: str) -> Path:
     """The JSON file that accumulates one (setting, task)."""
     return out / f"{setting}_{task}.json"
@@ -73,6 +64,7 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
     """Run the pipeline for the methods of (task, setting) not yet in ``out``; append the result."""
     from utility_jax import run
     from utility_jax.pipeline import METHOD_LABELS, check_methods
+    from utility_jax.report.metrics import git_commit
 
     path = results_path(out, setting, task)
     todo = [m for m in check_methods(methods) if m not in done_methods(path)]
@@ -90,10 +82,12 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
     cfg = json.loads((run_dir / "config.json").read_text())
     per_seed = rep["final_returns_per_seed"]
     record = {
-        "commit": _commit(), "command": "python -m utility_jax.run " + " ".join(argv),
+        "commit": git_commit(), "command": "python -m utility_jax.run " + " ".join(argv),
         "device": rep.get("device"), "seeds": seeds, "preset": cfg["preset"],
-        "wall_s": time.perf_counter() - t, "agent": per_seed["SAC agent"],
-        "methods": {m: {"label": METHOD_LABELS[m], "final_per_seed": per_seed[METHOD_LABELS[m]],
+        "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
+        "agent": per_seed[rep["agent_label"]],
+        "methods": {m: {"label": METHOD_LABELS[m],
+                        "final_per_seed": per_seed[rep["method_labels"][m]],
                         "wall_s": rep["stage_wall_s"].get(m)} for m in todo},
         "stage_wall_s": rep["stage_wall_s"], "improve_env_steps": rep["improve_env_steps"],
         "baseline_env_steps": rep["baseline_env_steps"], "method_budgets": rep["method_budgets"],

@@ -47,3 +47,15 @@ def truncate_jsonl(path: Path, keep: Callable[[dict], bool] | None = None) -> No
     """Rewrite a JSON-lines file keeping only records for which keep(record) is true."""
     recs = [r for r in read_jsonl(path) if keep is None or keep(r)]
     Path(path).write_text("".join(json.dumps(r) + "\n" for r in recs))
+
+
+def git_commit() -> str:
+    """The short commit hash of the working tree (``"unknown"`` outside a git checkout), for the
+    provenance of results files."""
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except Exception:  # noqa: BLE001 - no git, or not a checkout
+        return "unknown"
