@@ -1,9 +1,10 @@
 """The staged end-to-end UTILITY job behind ``python -m utility_jax.run``.
 
-agent (SAC, vmapped seeds) -> evaluate -> explain (per seed: demos, ML-IRL, MC Q, misleading pairs,
-cost) -> improve (UTILITY's triple loop, vmapped seeds) and the control "SAC continued" (same extra
-env steps) -> report. Every stage writes into the run directory and is skipped or resumed when its
-outputs are already there, so an interrupted run continues where it stopped.
+agent (SAC, PPO or TD3; vmapped seeds) -> evaluate -> explain (vmapped seeds: demos, ML-IRL, MC Q,
+misleading pairs, cost) -> each requested method in turn (UTILITY and its ablations from pi_hat;
+the "<agent> continued" control, RICE, SIL, LIR from the agent's state; same env-step budget,
+vmapped seeds) -> report. Every stage writes into the run directory and is skipped or resumed when
+its outputs are already there, so an interrupted run continues where it stopped.
 """
 
 from __future__ import annotations
@@ -30,8 +31,9 @@ UTILITY_VARIANTS = {"utility": "utility", "shaping-only": "shaping_only",
 ``rice-constraint`` is the constraint-only variant with the cost built from RICE's critical
 states (paper Table 3)."""
 
-BASELINES = {"sac": "continued", "rice": "rice", "sil": "sil", "lir": "lir"}
-"""Methods that fine-tune the agent's whole SAC state, with their ``utility_jax.baselines`` name."""
+BASELINES = {"rice": "rice", "sil": "sil", "lir": "lir"}
+"""Methods that fine-tune the SAC agent's whole state, with their ``utility_jax.baselines`` name
+(``sac``, the control, continues the agent with its own algorithm)."""
 
 METHODS: tuple[str, ...] = ("sac", "utility", "rice", "sil", "lir", "shaping-only",
                             "constraint-only", "shaping-no-diff", "rice-constraint")
@@ -111,16 +113,15 @@ def _index(tree: Any, i: int) -> Any:
     return jax.tree_util.tree_map(lambda x: x[i], tree)
 
 
-def _final(records: list[dict], seeds: int) -> tuple[float, float]:
-    last = max(r["chunk"] for r in records)
-    vals = np.array([r["eval_return"] for r in records if r["chunk"] == last][:seeds])
-    # Sample std (ddof=1) as in the results tables (utility_jax.report.stats); 0 for one seed.
-    return float(vals.mean()), float(vals.std(ddof=1)) if vals.size > 1 else 0.0
-
-
 def _per_seed(records: list[dict], seeds: int) -> list[float]:
     last = max(r["chunk"] for r in records)
     return [float(r["eval_return"]) for r in records if r["chunk"] == last][:seeds]
+
+
+def _final(records: list[dict], seeds: int) -> tuple[float, float]:
+    vals = np.array(_per_seed(records, seeds))
+    # Sample std (ddof=1) as in the results tables (utility_jax.report.stats); 0 for one seed.
+    return float(vals.mean()), float(vals.std(ddof=1)) if vals.size > 1 else 0.0
 
 
 def continued_config(agent_cfg: Any, improve_cfg: ImproveConfig) -> Any:
@@ -147,10 +148,6 @@ def continued_config(agent_cfg: Any, improve_cfg: ImproveConfig) -> Any:
     return dataclasses.replace(
         agent_cfg, steps_per_chunk=per_chunk // agent_cfg.num_envs,
         total_env_steps=agent_cfg.learning_starts + improve_cfg.num_chunks * per_chunk)
-
-
-continued_sac = continued_config
-"""Former name of :func:`continued_config`."""
 
 
 def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: int, seeds: int,
