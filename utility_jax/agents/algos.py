@@ -18,14 +18,11 @@ import dataclasses
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import jax
-import jax.numpy as jnp
-
 from utility_jax.agents.ppo import PPO, PPOConfig, PPOHParams
-from utility_jax.agents.runner import compile_sweep, run_chunks
+from utility_jax.agents.runner import run_sac
 from utility_jax.agents.sac import SACHParams, identity_reward, policy_mode, policy_sample
 from utility_jax.agents.td3 import TD3, TD3Config, TD3HParams
-from utility_jax.agents.train import SAC, SACConfig, sweep_hparams
+from utility_jax.agents.train import SAC, SACConfig
 
 
 class Algorithm(NamedTuple):
@@ -106,11 +103,8 @@ def run_agent(
     """``run_sac`` for any base agent: train ``seeds`` vmapped runs with metrics.jsonl and
     resumable whole-state checkpoints under out_dir; with a ``mesh`` the seed axis is sharded over
     its devices. Returns (batched state, records, timing)."""
-    hp = default_hparams(agent) if hp is None else hp
-    rps = None if reward_params is None else jax.tree_util.tree_map(
-        lambda x: jnp.broadcast_to(x, (seeds,) + jnp.shape(x)), reward_params)
-    init, chunk = compile_sweep(agent, mesh)
-    return run_chunks(lambda k, h, c: init(k, h), chunk, agent.cfg.num_chunks, out_dir, seed=seed,
-                      seeds=seeds, hps=sweep_hparams(hp, seeds), context=rps,
-                      checkpoint_every=checkpoint_every, stop_after_chunks=stop_after_chunks,
-                      progress=progress, desc=desc, mesh=mesh)
+    # run_sac only uses the protocol (init, chunk, cfg.num_chunks), so it drives every agent.
+    return run_sac(agent, out_dir, seed=seed, seeds=seeds,
+                   hp=default_hparams(agent) if hp is None else hp, reward_params=reward_params,
+                   checkpoint_every=checkpoint_every, stop_after_chunks=stop_after_chunks,
+                   progress=progress, desc=desc, mesh=mesh)
