@@ -151,6 +151,24 @@ def test_constraint_only_leaves_r_theta_equal_r_and_lambda_rises():
     assert lam[0] > 0 and np.all(np.diff(lam) > 0), lam
 
 
+def test_monte_carlo_jc_is_unbiased_and_skips_the_partial_first_episode():
+    # Constant cost 1 and no termination: every full episode costs sum_{t<10} gamma^t exactly.
+    # The pi_hat warm-up (8 vector steps) stops mid-episode, so the first episode of the stage
+    # is partial: it must not count, and the EMA must not be pulled towards its 0 start.
+    global CTX
+    CTX = CTX or _ctx()
+    imp = Improver(ImproveConfig(sac=SCFG, variant="constraint_only", eval_critic_hidden=(16, 16)),
+                   ENV, _rhat, lambda p, obs, act: jnp.ones(obs.shape[:-1]) * p)
+    hp = ImproveHParams(budget=0.0, dual_lr=1.0)
+    st0 = jax.jit(imp.init)(jax.random.PRNGKey(1), hp, CTX)
+    assert float(st0.trace.full.max()) == 0.0  # all envs are mid-episode after the warm-up
+    st, m = jax.jit(imp.train)(jax.random.PRNGKey(1), hp, CTX)
+    exact = sum(SCFG.discount ** t for t in range(10))
+    assert float(st.jc_mc_weight) > 0.9
+    np.testing.assert_allclose(float(st.jc_mc), exact, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(m["jc_mc"]), exact, rtol=1e-5)
+
+
 def test_slack_constraint_keeps_lambda_at_zero():
     _, _, _, m = _run("utility", budget=1e6, jc_estimator="critic")
     assert np.all(np.asarray(m["lambda"]) == 0.0) and np.all(np.asarray(m["kappa"]) == 0.0)

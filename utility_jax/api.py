@@ -30,10 +30,13 @@ def explain_agent(env, policy: Callable, *, preset: str = "cpu", out_dir: str | 
 
 
 def improve_agent(env, explanation, *, preset: str = "cpu", variant: str = "utility",
-                  budget_fraction: float = 0.5, seed: int = 0, config=None, hparams=None):
+                  budget_fraction: float = 0.5, budget_reference: str = "pi_hat", seed: int = 0,
+                  config=None, hparams=None):
     """UTILITY's improvement from an Explanation (starts from its pi_hat). Returns
     (final ImproveState, per-chunk metrics); the evaluation is the deterministic ground-truth
-    return. `config` (ImproveConfig) / `hparams` (ImproveHParams) override the preset."""
+    return. The cost budget is b = budget_fraction * J_c of ``budget_reference`` (``pi_hat`` or
+    ``demos``, see ``utility_jax.pipeline.reference_cost_return``). `config` (ImproveConfig) /
+    `hparams` (ImproveHParams) override the preset."""
     from utility_jax.explain.cost import cost_fn
     from utility_jax.explain.irl import apply_reward
     from utility_jax.improve import ImproveContext, ImproveHParams, Improver
@@ -48,8 +51,10 @@ def improve_agent(env, explanation, *, preset: str = "cpu", variant: str = "util
         return scale.scale * apply_reward(net, params, obs, action) + scale.shift
 
     improver = Improver(cfg, env, r_hat_apply, cost_fn)
+    from utility_jax.pipeline import reference_cost_return
+
     hp = hparams or ImproveHParams(
-        budget=budget_fraction * float(explanation.metrics.get("cost_return_demos", 0.0)))
+        budget=budget_fraction * reference_cost_return(explanation, budget_reference))
     ctx = ImproveContext(explanation.actor_params,
                          (explanation.reward_params, explanation.reward_scale),
                          explanation.cost_params)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from utility_jax.agents.runner import run_chunks, seed_keys
-from utility_jax.agents.sac import SACHParams
+from utility_jax.agents.sac import SACHParams, policy_sample
 from utility_jax.agents.train import SAC, SACConfig, sweep_hparams
 from utility_jax.improve import ImproveConfig, ImproveContext, ImproveHParams, Improver
 from utility_jax.report.metrics import read_jsonl
@@ -83,6 +83,24 @@ def check_methods(methods, algo: str = "sac") -> tuple[str, ...]:
     return tuple(out)
 
 
+BUDGET_REFERENCES = ("pi_hat", "demos")
+"""Whose J_c the cost budget b is a fraction of (PipelineConfig.budget_reference)."""
+
+
+def reference_cost_return(explanation, reference: str) -> float:
+    """J_c that the budget is a fraction of: the explanation's ``cost_return_pi_hat`` (J_c of
+    the stochastic pi_hat on fresh episodes) or ``cost_return_demos`` (of the agent's
+    demonstrations). Raises ValueError for another reference."""
+    if reference not in BUDGET_REFERENCES:
+        raise ValueError(f"unknown budget reference {reference!r}; choose one of "
+                         f"{', '.join(BUDGET_REFERENCES)}")
+    m = explanation.metrics
+    if reference == "pi_hat" and "cost_return_pi_hat" not in m:
+        raise ValueError("this explanation predates cost_return_pi_hat: rerun the explanation "
+                         "stage (delete <run>/explain) or use --budget-reference demos")
+    return float(m[f"cost_return_{reference}"])
+
+
 @dataclasses.dataclass(frozen=True)
 class PipelineConfig:
     """Budgets of every stage (static)."""
@@ -95,7 +113,10 @@ class PipelineConfig:
     improve: ImproveConfig
     """UTILITY's improvement (its sac.total_env_steps is the improvement budget)."""
     budget_fraction: float = 0.5
-    """Cost budget b = budget_fraction * J_c of the agent's demonstrations."""
+    """Cost budget b = budget_fraction * J_c of ``budget_reference``."""
+    budget_reference: str = "pi_hat"
+    """Whose J_c the budget is a fraction of: ``pi_hat`` (the stochastic imitation policy the
+    improvement starts from, on fresh episodes) or ``demos`` (the agent's demonstrations)."""
     methods: tuple[str, ...] = ("utility", "sac")
     """Improvement methods to run after the explanation (names of ``METHODS``), one after the
     other, each with the same improvement budget and evaluation."""
@@ -186,24 +207,32 @@ def _rice_constraint_context(env, cfg: PipelineConfig, run_dir: Path, ts, agent:
     """(ImproveContext with RICE's cost, budgets[S]) for ``rice-constraint``; cached on disk."""
     from utility_jax.baselines import method_config
     from utility_jax.baselines.rice_constraint import rice_cost
-    from utility_jax.checkpoint import latest_checkpoint, restore_checkpoint, save_checkpoint
+    from utility_jax.checkpoint import (latest_checkpoint, read_meta, restore_checkpoint,
+                                        save_checkpoint)
     from utility_jax.explain import explain_preset
 
     ecfg = explain_preset(cfg.explain_preset)
     rcfg = method_config("rice", cfg.method_preset)
-    fn = jax.jit(jax.vmap(lambda a, k: rice_cost(
+    nets = explanations[0].sac_nets
+    by_pi_hat = cfg.budget_reference == "pi_hat"
+    fn = jax.jit(jax.vmap(lambda a, k, ph: rice_cost(
         env, agent.nets, a, k, num_demos=ecfg.num_demos, discount=ecfg.mc.discount,
-        rice_cfg=rcfg, cost_cfg=ecfg.cost)[:2]))
+        rice_cfg=rcfg, cost_cfg=ecfg.cost,
+        ref_policy=(lambda o, kk: policy_sample(nets, ph, o, kk)[0]) if by_pi_hat else None)[:2]))
+    pi_hats = _stack([e.actor_params for e in explanations])
     keys = jnp.stack([jax.random.PRNGKey(30_000 + seed + i) for i in range(seeds)])
     d = run_dir / method_dir("rice-constraint") / "rice_cost"
     path = latest_checkpoint(d)
+    if path is not None and read_meta(path).get("budget_reference", "demos") != cfg.budget_reference:
+        path = None  # cached for the other budget reference: recompute
     if path is not None:
-        cost, jc = restore_checkpoint(path, jax.eval_shape(fn, ts.params.actor, keys))
+        cost, jc = restore_checkpoint(path, jax.eval_shape(fn, ts.params.actor, keys, pi_hats))
         log(f"[utility_jax] rice-constraint: RICE's critical-state cost loaded from {d}")
     else:
         log("[utility_jax] rice-constraint: RICE mask network and critical states of the agent")
-        cost, jc = jax.block_until_ready(fn(ts.params.actor, keys))
-        save_checkpoint(d, 0, (cost, jc), {"seeds": seeds, "seed": seed}, keep=1)
+        cost, jc = jax.block_until_ready(fn(ts.params.actor, keys, pi_hats))
+        save_checkpoint(d, 0, (cost, jc), {"seeds": seeds, "seed": seed,
+                                           "budget_reference": cfg.budget_reference}, keep=1)
     ctx = _stack([ImproveContext(e.actor_params, (e.reward_params, e.reward_scale), _index(cost, i))
                   for i, e in enumerate(explanations)])
     return ctx, cfg.budget_fraction * np.asarray(jax.device_get(jc))
@@ -255,8 +284,8 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
         explanations = _explain_all(env, cfg, run_dir, ts, agent, seed=seed, seeds=seeds,
                                     progress=progress, log=log)
         walls["explain"] = time.perf_counter() - t
-        jc_demo = np.array([e.metrics.get("cost_return_demos", 0.0) for e in explanations])
-        budgets = cfg.budget_fraction * jc_demo
+        budgets = cfg.budget_fraction * np.array([reference_cost_return(e, cfg.budget_reference)
+                                                  for e in explanations])
 
     ex0 = explanations[0] if explanations else None
 

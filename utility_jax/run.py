@@ -82,7 +82,10 @@ class RunArgs:
     continued), rice, sil, lir; ablations (paper Tables 2-3) shaping-only, constraint-only,
     shaping-no-diff, rice-constraint."""
     budget_fraction: float = 0.5
-    """Cost budget b as a fraction of J_c of the agent's demonstrations."""
+    """Cost budget b as a fraction of J_c of --budget-reference."""
+    budget_reference: Literal["pi_hat", "demos"] = "pi_hat"
+    """Whose J_c the budget is a fraction of: pi_hat (the stochastic imitation policy the
+    improvement starts from, on fresh episodes) or demos (the agent's demonstrations)."""
     agent_only: bool = False
     """Run only the agent and evaluate stages."""
 
@@ -94,7 +97,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
         "task": args.task, "delay": args.delay, "episode_length": args.episode_length,
         "preset": preset, "seeds": args.seeds, "seed": args.seed, "methods": list(args.methods),
         "agent_algo": args.agent_algo, "improve_chunks": args.improve_chunks,
-        "budget_fraction": args.budget_fraction,
+        "budget_fraction": args.budget_fraction, "budget_reference": args.budget_reference,
         "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
         "backend": jax.default_backend(),
@@ -140,7 +143,7 @@ def main(argv: list[str] | None = None) -> Path:
     if args.resume is not None:
         saved = _check_resume(Path(args.resume), args)
         for field in ("task", "delay", "episode_length", "seeds", "seed", "budget_fraction",
-                      "improve_chunks"):
+                      "budget_reference", "improve_chunks"):
             if field in saved:
                 setattr(args, field, saved[field])
         if "methods" not in args._explicit and "methods" in saved:
@@ -245,6 +248,7 @@ def main(argv: list[str] | None = None) -> Path:
     icfg.validate()
     pcfg = PipelineConfig(agent=cfg, explain_preset=preset, improve=icfg,
                           budget_fraction=args.budget_fraction,
+                          budget_reference=args.budget_reference,
                           methods=check_methods(args.methods, args.agent_algo),
                           agent_algo=args.agent_algo, method_preset=preset)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,

@@ -29,11 +29,13 @@ from utility_jax.explain.demos import collect_demos
 def rice_cost(env, sac_nets: SACNets, agent_actor: Any, key: jax.Array, *, num_demos: int,
               discount: float, rice_cfg: RICEConfig = RICEConfig(),
               rice_hp: RICEHParams = RICEHParams(), cost_cfg: CostConfig = CostConfig(),
-              cost_hp: CostHParams = CostHParams()):
+              cost_hp: CostHParams = CostHParams(), ref_policy=None):
     """The cost of RICE's critical pairs and its demonstrations' J_c.
 
-    Returns ``(CostParams, J_c of num_demos fresh agent demonstrations, diagnostics dict)``.
-    The cost's K is RICE's ``pool_size``.
+    Returns ``(CostParams, J_c, diagnostics dict)``: J_c of num_demos fresh agent
+    demonstrations, or, with ``ref_policy(obs, key) -> action`` (e.g. pi_hat, where the
+    improvement starts), of num_demos fresh episodes of that policy. The cost's K is RICE's
+    ``pool_size``.
     """
     k_rice, k_demo = jax.random.split(key)
     expl = rice_explain(env, sac_nets, agent_actor, k_rice, rice_cfg, rice_hp)
@@ -45,6 +47,9 @@ def rice_cost(env, sac_nets: SACNets, agent_actor: Any, key: jax.Array, *, num_d
     flat_valid = demos.valid.reshape(-1).astype(jnp.float32)
     ok = jnp.ones((obs.shape[0],), jnp.float32)
     cost = make_cost(obs, action, ok, flat_obs, flat_act, flat_valid, cost_cfg, cost_hp)
+    if ref_policy is not None:
+        demos = collect_demos(env, ref_policy, jax.random.fold_in(k_demo, 1), num_demos,
+                              keep_states=False)
     jc = cost_return(cost, demos.obs, demos.action, demos.step, discount, demos.valid)
     diag = {"rice_mask_fidelity": expl.metrics["fidelity"], "critical_pairs": obs.shape[0]}
     return cost, jc, diag

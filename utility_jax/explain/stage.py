@@ -358,6 +358,12 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
             fraction_misleading=jnp.sum(vl & (lv.level > 0)) / n_valid,
             cost_bandwidth=cost.bandwidth,
             cost_return_demos=cost_return(cost, d.obs, d.action, d.step, cfg.mc.discount, d.valid))
+        # J_c of the stochastic pi_hat, where the improvement starts (its budget reference):
+        # fresh episodes, as many as there are demonstrations, states not kept.
+        ph = collect_demos(env, lambda o, kk: pf(a, o, kk), jax.random.fold_in(k, 1), m_demos,
+                           keep_states=False)
+        stats["cost_return_pi_hat"] = cost_return(cost, ph.obs, ph.action, ph.step,
+                                                  cfg.mc.discount, ph.valid)
         return pairs, cost, level, stats
 
     pairs, cost, level, low = sm(low_level, 0, 0, 0, 0, None, None)(

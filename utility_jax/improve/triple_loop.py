@@ -88,9 +88,14 @@ class ImproveConfig:
     """Critic-only updates (SAC critic, Q_r, Q_c; actor frozen) after the pi_hat warm-up
     collection, so the first actor updates see sensible values."""
     jc_estimator: Literal["critic", "mc"] = "mc"
-    """J_c_hat for the dual step: "mc" = EMA (rate 0.1) of finished episodes' discounted cost
-    (unbiased for the recent policies, updated when episodes end); "critic" = mean of V_c over
-    the current episodes' first observations (fresh every step, but biased while Q_c learns)."""
+    """J_c_hat for the dual step: "mc" = bias-corrected EMA (rate ``jc_mc_rate``) of the
+    discounted cost of finished episodes that began inside the stage (the mean over the envs
+    that finished at that step; updated when episodes end, lambda held until the first one
+    does); "critic" = mean of V_c over the current episodes' first observations (fresh every
+    step, but biased while Q_c learns)."""
+    jc_mc_rate: float = 0.5
+    """EMA rate of the "mc" J_c_hat per update (each update already averages all the envs whose
+    episode ended at that step)."""
 
     @property
     def constrained(self) -> bool:
@@ -115,6 +120,8 @@ class ImproveConfig:
 
     def validate(self) -> "ImproveConfig":
         """Raise BudgetError/ValueError, saying what to change, for configurations that cannot run."""
+        if not 0.0 < self.jc_mc_rate <= 1.0:
+            raise ValueError(f"jc_mc_rate must be in (0, 1], got {self.jc_mc_rate}")
         if self.jc_estimator not in ("critic", "mc"):
             raise ValueError(f"jc_estimator must be 'critic' or 'mc', got {self.jc_estimator!r}")
         if self.variant not in VARIANTS:
@@ -181,6 +188,9 @@ class OnPolicyTrace(NamedTuple):
     """First observation of the current episode (for J_c_hat = E[V_c(s_0)])."""
     cost_acc: jax.Array
     """Discounted cost so far in the episode (Monte-Carlo J_c)."""
+    full: jax.Array
+    """1 where the current episode began inside the stage (so cost_acc covers it from t = 0);
+    episodes already running when the stage started are left out of J_c_hat."""
 
 
 class ImproveState(NamedTuple):
@@ -197,7 +207,12 @@ class ImproveState(NamedTuple):
     kappa_num: jax.Array
     kappa_den: jax.Array
     jc_mc: jax.Array
-    """EMA of finished episodes' discounted cost (Monte-Carlo J_c, reported)."""
+    """Bias-corrected EMA of finished episodes' discounted cost (Monte-Carlo J_c, see
+    ImproveConfig.jc_estimator); 0 until the first full episode ends."""
+    jc_mc_ema: jax.Array
+    """The EMA itself, started at 0 (jc_mc = jc_mc_ema / jc_mc_weight)."""
+    jc_mc_weight: jax.Array
+    """1 - (1 - rate)^n after n EMA updates (0: no full episode has ended yet)."""
     buffer: ReplayBuffer
     env_state: Any
     trace: OnPolicyTrace
@@ -308,9 +323,15 @@ class Improver:
         state = ImproveState(
             sac=sac, sac_opt=sac_opt, q_r=q_r, q_c=q_c, theta=theta, theta_opt=theta_opt,
             lam=lam0, kappa_num=jnp.zeros(()), kappa_den=jnp.zeros(()), jc_mc=jnp.zeros(()),
+            jc_mc_ema=jnp.zeros(()), jc_mc_weight=jnp.zeros(()),
             buffer=buffer, env_state=env_state,
-            trace=OnPolicyTrace(jnp.zeros(s.num_envs), jnp.zeros(s.num_envs), jnp.ones(s.num_envs),
-                                env_state.obs, jnp.zeros(s.num_envs)),
+            # The warm-up may stop mid-episode: gamma^t of the true step t, and those episodes
+            # are not "full" (their cost before the stage is not in cost_acc).
+            trace=OnPolicyTrace(jnp.zeros(s.num_envs), jnp.zeros(s.num_envs),
+                                jnp.power(jnp.float32(s.discount),
+                                          env_state.info["steps"].astype(jnp.float32)),
+                                env_state.obs, jnp.zeros(s.num_envs),
+                                (env_state.info["steps"] == 0).astype(jnp.float32)),
             key=k_run, iteration=jnp.zeros((), jnp.int32),
             env_steps=jnp.asarray(s.learning_starts, jnp.int32))
         if self.cfg.critic_warmup_updates:
@@ -369,15 +390,21 @@ class Improver:
                               disc=tr.disc, lam_r=lam_r, lam_c=lam_c)
         cost_acc = tr.cost_acc + tr.disc * c
         done = ns.done
-        finished = jnp.sum(done)
-        jc_mc = jnp.where(finished > 0,
-                          0.9 * st.jc_mc + 0.1 * jnp.sum(done * cost_acc) / jnp.maximum(finished, 1),
-                          st.jc_mc)
+        counted = done * tr.full
+        finished = jnp.sum(counted)
+        new = finished > 0
+        rate = self.cfg.jc_mc_rate
+        ema = jnp.where(new, (1 - rate) * st.jc_mc_ema
+                        + rate * jnp.sum(counted * cost_acc) / jnp.maximum(finished, 1), st.jc_mc_ema)
+        weight = jnp.where(new, (1 - rate) * st.jc_mc_weight + rate, st.jc_mc_weight)
+        jc_mc = jnp.where(weight > 0, ema / jnp.maximum(weight, 1e-8), 0.0)
         keep = 1.0 - done
         trace = OnPolicyTrace(lam_r * keep, lam_c * keep,
                               jnp.where(done > 0, 1.0, tr.disc * self.cfg.sac.discount),
-                              jnp.where(done[:, None] > 0, ns.obs, tr.start_obs), cost_acc * keep)
-        st = st._replace(buffer=buffer, env_state=ns, trace=trace, jc_mc=jc_mc,
+                              jnp.where(done[:, None] > 0, ns.obs, tr.start_obs), cost_acc * keep,
+                              jnp.where(done > 0, 1.0, tr.full))
+        st = st._replace(buffer=buffer, env_state=ns, trace=trace, jc_mc=jc_mc, jc_mc_ema=ema,
+                         jc_mc_weight=weight,
                          env_steps=st.env_steps + self.cfg.sac.num_envs)
         return st, step, ns
 
@@ -417,8 +444,9 @@ class Improver:
             st, m = self._inner(st, hp, ctx, lam, ks[3 * n_bar + 1])
             sac_m.append(m)
             if self.cfg.constrained:
+                # "mc": until a full episode has ended there is no estimate: g = 0, lambda stays.
                 jc = self.jc_hat(st, ks[3 * n_bar + 2]) if self.cfg.jc_estimator == "critic" \
-                    else st.jc_mc
+                    else jnp.where(st.jc_mc_weight > 0, st.jc_mc, hp.budget)
                 lam = dual_step(lam, jc, hp.budget, dual_step_size(hp.dual_lr, n_bar, hp.dual_eta))
                 jcs.append(jc)
         lam_last = lam
