@@ -70,9 +70,11 @@ def test_unknown_method_is_refused_before_any_work(tmp_path):
 
 
 def test_sac_only_methods_are_refused_for_other_agents_before_any_work(tmp_path):
+    # RICE, SIL and LIR fine-tune TD3/PPO agents with their own algorithm; RICE+constraint is
+    # still SAC-only.
     with pytest.raises(SystemExit, match="--agent-algo sac"):
         run.main(["--task", "point_mass", "--preset", "tiny", "--out", str(tmp_path),
-                  "--agent-algo", "td3", "--methods", "utility", "rice"])
+                  "--agent-algo", "td3", "--methods", "utility", "rice", "rice-constraint"])
     assert not any(tmp_path.iterdir())
 
 

@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from utility_jax.agents.runner import run_chunks, seed_keys
-from utility_jax.agents.sac import SACHParams, policy_sample
-from utility_jax.agents.train import SAC, SACConfig, sweep_hparams
+from utility_jax.agents.sac import policy_sample
+from utility_jax.agents.train import SAC, sweep_hparams
 from utility_jax.improve import ImproveConfig, ImproveContext, ImproveHParams, Improver
 from utility_jax.report.metrics import read_jsonl
 
@@ -32,8 +32,9 @@ UTILITY_VARIANTS = {"utility": "utility", "shaping-only": "shaping_only",
 states (paper Table 3)."""
 
 BASELINES = {"rice": "rice", "sil": "sil", "lir": "lir"}
-"""Methods that fine-tune the SAC agent's whole state, with their ``utility_jax.baselines`` name
-(``sac``, the control, continues the agent with its own algorithm)."""
+"""Methods that fine-tune the agent's whole state with the agent's own algorithm (SAC, TD3 or
+PPO), with their ``utility_jax.baselines`` name (``sac``, the control, continues the agent with
+its own algorithm alone)."""
 
 METHODS: tuple[str, ...] = ("sac", "utility", "rice", "sil", "lir", "shaping-only",
                             "constraint-only", "shaping-no-diff", "rice-constraint")
@@ -44,8 +45,20 @@ METHOD_LABELS = {"sac": "SAC continued", "utility": "UTILITY", "rice": "RICE", "
                  "shaping-no-diff": "shaping without r - r_hat", "rice-constraint": "RICE+constraint"}
 """Report names of the methods (for a SAC agent; see ``method_label``)."""
 
-SAC_ONLY = ("rice", "sil", "lir", "rice-constraint")
-"""Methods built on the SAC agent's own state or networks (not run for PPO/TD3 agents)."""
+ALGOS = ("sac", "ppo", "td3")
+"""Base-agent algorithms of ``--agent-algo``."""
+
+SAC_ONLY = ("rice-constraint",)
+"""Methods built on the SAC agent's own networks (not run for PPO/TD3 agents)."""
+
+METHOD_ALGOS: dict[str, tuple[str, ...]] = {
+    **{m: ALGOS for m in ("sac", "utility", "shaping-only", "constraint-only", "shaping-no-diff")},
+    # RICE, SIL and LIR fine-tune the agent's whole state with the agent's own algorithm.
+    "rice": ("sac", "td3", "ppo"), "sil": ("sac", "td3", "ppo"), "lir": ("sac", "td3", "ppo"),
+    **{m: ("sac",) for m in SAC_ONLY},
+}
+"""The agent algorithms each method of ``METHODS`` is implemented for (the baselines' entries
+match ``utility_jax.baselines.METHOD_ALGOS``)."""
 
 
 def agent_label(algo: str = "sac") -> str:
@@ -71,11 +84,12 @@ def check_methods(methods, algo: str = "sac") -> tuple[str, ...]:
     for m in methods:
         if m not in METHODS:
             raise ValueError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
-        if algo != "sac" and m in SAC_ONLY:
-            ok = [x for x in METHODS if x not in SAC_ONLY]
-            raise ValueError(f"method {m!r} fine-tunes a SAC agent's own state and is not "
-                             f"implemented for a {algo.upper()} agent: use --agent-algo sac, or "
-                             f"choose from {', '.join(ok)}")
+        if algo not in METHOD_ALGOS[m]:
+            ok = [x for x in METHODS if algo in METHOD_ALGOS[x]]
+            need = " or ".join(f"--agent-algo {a}" for a in METHOD_ALGOS[m])
+            raise ValueError(f"method {m!r} is implemented for {'/'.join(METHOD_ALGOS[m]).upper()}"
+                             f" agents, not for a {algo.upper()} agent: use {need}, or choose "
+                             f"from {', '.join(ok)}")
         if m not in out:
             out.append(m)
     if not out:
@@ -207,8 +221,12 @@ def _rice_constraint_context(env, cfg: PipelineConfig, run_dir: Path, ts, agent:
     """(ImproveContext with RICE's cost, budgets[S]) for ``rice-constraint``; cached on disk."""
     from utility_jax.baselines import method_config
     from utility_jax.baselines.rice_constraint import rice_cost
-    from utility_jax.checkpoint import (latest_checkpoint, read_meta, restore_checkpoint,
-                                        save_checkpoint)
+    from utility_jax.checkpoint import (
+        latest_checkpoint,
+        read_meta,
+        restore_checkpoint,
+        save_checkpoint,
+    )
     from utility_jax.explain import explain_preset
 
     ecfg = explain_preset(cfg.explain_preset)
@@ -238,22 +256,24 @@ def _rice_constraint_context(env, cfg: PipelineConfig, run_dir: Path, ts, agent:
     return ctx, cfg.budget_fraction * np.asarray(jax.device_get(jc))
 
 
-def _run_baseline(env, cfg: PipelineConfig, ccfg: SACConfig, method: str, ts, out_dir: Path, *,
+def _run_baseline(env, cfg: PipelineConfig, ccfg: Any, method: str, ts, out_dir: Path, *,
                   seed: int, seeds: int, checkpoint_every: int, progress: bool, log,
                   mesh=None) -> None:
-    """Run (or resume) a baseline that fine-tunes the agent's whole state (RICE, SIL, LIR)."""
+    """Run (or resume) a baseline that fine-tunes the agent's whole state (RICE, SIL, LIR) with
+    the agent's own algorithm (``ccfg``, the "<agent> continued" config, selects it: SAC, TD3 or
+    PPO), for the same env steps and with the same evaluation as "<agent> continued"."""
     from utility_jax.baselines import BudgetConfig, make_improver, method_config
 
     budget = BudgetConfig(env_steps=ccfg.num_chunks * ccfg.steps_per_env_chunk, sac=ccfg)
     name = BASELINES[method]
-    imp = make_improver(name, env, budget, method_config(name, cfg.method_preset))
+    imp = make_improver(name, env, budget, method_config(name, cfg.method_preset, budget.algo))
     mhp = imp.default_hparams()
-    log(f"[utility_jax] {METHOD_LABELS[method]}: {budget.env_steps} env steps from the agent's "
-        "whole state")
+    log(f"[utility_jax] {METHOD_LABELS[method]}: {budget.env_steps} env steps from the "
+        f"{budget.algo.upper()} agent's whole state, fine-tuning with {budget.algo.upper()}")
     init = jax.jit(jax.vmap(lambda k, h, a: imp.init(a, k, h, mhp)[0]))
     chunk = jax.jit(jax.vmap(lambda st, h: imp.chunk(st, h, mhp)), donate_argnums=(0,))
     run_chunks(init, lambda st, h, a: chunk(st, h), budget.num_chunks, out_dir, seed=seed,
-               seeds=seeds, hps=sweep_hparams(SACHParams(), seeds), context=ts,
+               seeds=seeds, hps=sweep_hparams(imp.agent_hparams(), seeds), context=ts,
                checkpoint_every=checkpoint_every, progress=progress, desc=METHOD_LABELS[method],
                mesh=mesh)
 

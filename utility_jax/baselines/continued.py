@@ -1,8 +1,9 @@
-"""The "SAC continued" control that every improvement method must beat.
+"""The "<agent> continued" control that every improvement method must beat.
 
-Plain SAC on the ground-truth reward r from the agent's full state (actor, critics, target,
-temperature, Adam states, replay buffer, env states) for the same improvement budget of env steps
-as every other method: exactly the agent's own ``SAC.chunk`` run further, with a fresh run key.
+The agent's own algorithm (SAC, TD3 or PPO) on the ground-truth reward r from the agent's full
+state (networks, targets, temperature, optimiser states, replay buffer or observation statistics,
+env states) for the same improvement budget of env steps as every other method: exactly the
+agent's own ``train_step`` (PPO: ``iteration``) run further, with a fresh run key.
 """
 
 from __future__ import annotations
@@ -12,14 +13,13 @@ from typing import Any
 
 import jax
 
-from utility_jax.agents.sac import SACHParams
-from utility_jax.agents.train import SAC, TrainState
-from utility_jax.baselines.common import BudgetConfig, ImproveState, finish_chunk, start_state
+from utility_jax.baselines.common import BudgetConfig, FineTuner, ImproveState, start_state
 
 
 @dataclasses.dataclass(frozen=True)
-class Continued:
-    """SAC continued (pure ``init`` / ``chunk``): a thin layer over ``SAC.chunk``."""
+class Continued(FineTuner):
+    """"<agent> continued" (pure ``init`` / ``chunk``): a thin layer over the agent's train step;
+    for SAC, TD3 and PPO agents."""
 
     env: Any
     budget: BudgetConfig
@@ -28,26 +28,26 @@ class Continued:
 
     name = "continued"
 
-    @property
-    def sac(self) -> SAC:
-        """The SAC core with the agent's configuration."""
-        return SAC(self.budget.sac, self.env)
-
     def default_hparams(self) -> tuple:
         """No method-specific scalars."""
         return ()
 
-    def init(self, agent_state: TrainState, key: jax.Array, hp: SACHParams = SACHParams(),
-             mhp: Any = ()):
+    def init(self, agent_state: Any, key: jax.Array, hp: Any = None, mhp: Any = ()):
         """The agent's state with a fresh run key."""
         del hp, mhp
         self.budget.validate()
         return start_state(agent_state, key), {}
 
-    def chunk(self, st: ImproveState, hp: SACHParams = SACHParams(), mhp: Any = ()):
-        """``steps_per_chunk`` plain SAC train steps, then the common evaluation."""
+    def chunk(self, st: ImproveState, hp: Any = None, mhp: Any = ()):
+        """``steps_per_chunk`` plain train steps of the agent's algorithm (PPO: iterations), then
+        the common evaluation."""
         del mhp
-        sac = self.sac
-        ts, m = jax.lax.scan(lambda t, _: sac.train_step(t, hp), st.ts, None,
-                             length=self.budget.sac.steps_per_chunk)
-        return finish_chunk(sac, st._replace(ts=ts), dict(m))
+        hp = self.agent_hparams(hp)
+        agent = self.core.agent
+        step = agent.iteration if self.algo == "ppo" else agent.train_step
+
+        def train_step(s: ImproveState):
+            ts, m = step(s.ts, hp)
+            return s._replace(ts=ts), m
+
+        return self.run_chunk(train_step, st)

@@ -1,4 +1,8 @@
-"""LIR: learning intrinsic rewards for policy gradient (Zheng et al., NeurIPS 2018), on SAC.
+"""LIR: learning intrinsic rewards for policy gradient (Zheng et al., NeurIPS 2018), fine-tuning
+with the agent's own algorithm: SAC, TD3 or PPO (chosen by the agent config in
+``BudgetConfig.sac``). The SAC version is described first, then what differs for TD3 and PPO.
+
+**SAC.**
 
 * **Intrinsic reward** ``r_in(s, a)``: an MLP on (s, a) with tanh hidden layers and a tanh output
   (LIRPG's architecture, 2 x 64), output layer initialised to zero so that r_in = 0 and the
@@ -26,6 +30,30 @@
 * **Schedule.** Per train step: one vector env step, G SAC updates (+ G extrinsic-critic
   updates), then ``meta_updates_per_step`` meta-gradient steps of eta on fresh batches, from the
   current actor/critic/Adam states.
+
+**TD3.** The policy learns by TD3 updates (policy delay, target smoothing) on ``r + w r_in``.
+``Q_ex`` is a twin critic on r alone with TD3's target (clipped double Q of the target critic of
+Q_ex at the smoothed action of TD3's target actor), Polyak-averaged after every update. The
+look-ahead is one full (delayed) TD3 update, ``theta'(eta) = actor_step(critic_step(eta))``: a
+critic step on the mixed reward (with the same reward-sensitivity term, since TD3's target also
+stops gradients) then the deterministic-policy-gradient actor step ascending ``Q_1(s, mu(s))`` on
+the updated critic, both with TD3's Adam states; ``J_ex(theta') = mean_s min_i Q_ex_i(s,
+mu_theta'(s))`` (no sampling noise: the actor is deterministic). ``td3_lookahead_update`` equals
+``td3_update(..., delayed_step=True)``'s actor (tested).
+
+**PPO** (LIRPG's own setting). One train step is one PPO iteration on ``r + w r_in(s, tanh(u))``:
+the rollout, then the agent's PPO update (its value network learns the mixed return, LIRPG's
+V^{ex+in}). An extrinsic value network ``V_ex`` (the agent's value architecture, initialised from
+the agent's value network) regresses on the GAE targets of r alone after every iteration
+(``update_epochs`` x ``num_minibatches`` Adam steps, as the agent's value). The meta-gradient
+goes through one PPO policy update, as LIRPG's through one policy-gradient step: from the
+rollout's parameters and Adam state, ``theta'(eta)`` is one clipped-surrogate Adam step (PPO's
+loss, global-norm clip and Adam, ``eps_root`` as above) on a random minibatch of the rollout whose
+advantages are the GAE of ``reward_scale (r + w r_in_eta)`` with the agent's value network
+(differentiable in eta; GAE is linear in the reward); the extrinsic objective is LIRPG's
+importance-sampled ``J_ex(theta') = mean_b pi_theta'(u_b|s_b) / pi_old(u_b|s_b) * A_ex_b`` on the
+same minibatch, with ``A_ex`` the GAE of ``reward_scale * r`` under ``V_ex``. eta takes one Adam
+step per iteration (``meta_updates_per_step`` minibatches).
 """
 
 from __future__ import annotations
@@ -38,6 +66,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from utility_jax.agents import td3 as td3_lib
+from utility_jax.agents.common import clip_by_global_norm
+from utility_jax.agents.ppo import PPO, PPOBatch, PPOHParams, Rollout, gae, normal_log_prob
 from utility_jax.agents.replay import Transition, buffer_sample
 from utility_jax.agents.sac import (
     SACHParams,
@@ -48,17 +79,16 @@ from utility_jax.agents.sac import (
     critic_loss,
     policy_sample,
 )
-from utility_jax.agents.train import SAC, TrainState
+from utility_jax.agents.td3 import TD3HParams, TD3Nets, TD3OptState, TD3Params
 from utility_jax.baselines.common import (
     BudgetConfig,
+    FineTuner,
     ImproveState,
-    act_and_step,
     advance,
-    finish_chunk,
-    sac_updates,
     start_state,
     step_metrics,
 )
+from utility_jax.baselines.learners import PPOLearner
 
 LOOKAHEAD_EPS_ROOT = 1e-16
 """``eps_root`` of the differentiated look-ahead Adam steps (the real updates use 0)."""
@@ -114,7 +144,8 @@ class LIRHParams(NamedTuple):
 
 
 class ExtrinsicCritic(NamedTuple):
-    """Q_ex: twin critic of the current policy on the ground-truth reward."""
+    """Q_ex: twin critic of the current policy on the ground-truth reward (PPO: the extrinsic
+    value network V_ex, with ``target = ()``)."""
 
     critic: Any
     target: Any
@@ -188,17 +219,29 @@ def _lookahead_adam_step(params, grads, opt_state):
     return optax.apply_updates(params, upd)
 
 
+def reward_sensitive_critic_grad(loss_fn, critic_apply, critic_params, batch: Transition,
+                                 reward: jax.Array):
+    """Gradient of a TD critic loss w.r.t. the critic that is differentiable w.r.t. ``reward``.
+
+    ``loss_fn(critic_params, reward) -> loss`` is ``0.5 mean_b sum_i (Q_i(s_b, a_b) - y_b)^2``
+    with a target ``y = reward + ...`` whose gradient is stopped (SAC's and TD3's critic losses);
+    its critic gradient is linear in the reward with slope ``-mean_b sum_i dQ_i/dc``, restored by
+    the zero-valued term ``-mean_b sum_i Q_i(s_b, a_b) (reward_b - stop_gradient(reward_b))``."""
+    g = jax.grad(loss_fn)(critic_params, jax.lax.stop_gradient(reward))
+
+    def sensitivity(c):
+        q = critic_apply(c, batch.obs, batch.action)  # [B, n_critics]
+        return -jnp.mean(jnp.sum(q, axis=-1) * (reward - jax.lax.stop_gradient(reward)))
+
+    return jax.tree_util.tree_map(jnp.add, g, jax.grad(sensitivity)(critic_params))
+
+
 def _critic_grad_with_reward_sensitivity(nets: SACNets, params: SACParams, batch: Transition,
                                          reward: jax.Array, key: jax.Array):
     """grad of SAC's critic_loss w.r.t. the critic, differentiable w.r.t. the reward."""
-    g, _ = jax.grad(critic_loss, has_aux=True)(params.critic, params, nets, batch,
-                                               jax.lax.stop_gradient(reward), key)
-
-    def sensitivity(c):
-        q = nets.critic.apply(c, batch.obs, batch.action)  # [B, n_critics]
-        return -jnp.mean(jnp.sum(q, axis=-1) * (reward - jax.lax.stop_gradient(reward)))
-
-    return jax.tree_util.tree_map(jnp.add, g, jax.grad(sensitivity)(params.critic))
+    return reward_sensitive_critic_grad(
+        lambda c, r: critic_loss(c, params, nets, batch, r, key)[0], nets.critic.apply,
+        params.critic, batch, reward)
 
 
 def lookahead_update(eta, lcfg: LIRConfig, weight, nets: SACNets, params: SACParams,
@@ -237,29 +280,182 @@ def meta_gradient(eta, lcfg: LIRConfig, weight, nets: SACNets, params: SACParams
                                                    q_ex_critic, batch, key, hp)
 
 
+# ---- TD3 ------------------------------------------------------------------------------------
+def td3_extrinsic_critic_update(nets: TD3Nets, params: TD3Params, q_ex: ExtrinsicCritic,
+                                batch: Transition, key: jax.Array, hp: TD3HParams,
+                                lhp: LIRHParams):
+    """One TD step of Q_ex on reward_scale * r with TD3's target (Q_ex's target critic at the
+    smoothed action of the learner's target actor) and its Polyak target."""
+    p = params._replace(critic=q_ex.critic, target_critic=q_ex.target)
+    y = td3_lib.critic_target(nets, p, batch, hp.reward_scale * batch.reward, key, hp)
+    (loss, _), g = jax.value_and_grad(td3_lib.critic_loss, has_aux=True)(q_ex.critic, nets,
+                                                                         batch, y)
+    upd, opt = _adam(lhp.extrinsic_critic_lr).update(g, q_ex.opt, q_ex.critic)
+    critic = optax.apply_updates(q_ex.critic, upd)
+    target = optax.incremental_update(critic, q_ex.target, nets.tau)
+    return ExtrinsicCritic(critic, target, opt), loss
+
+
+def td3_lookahead_update(eta, lcfg: LIRConfig, weight, nets: TD3Nets, params: TD3Params,
+                         opt: TD3OptState, batch: Transition, key: jax.Array, hp: TD3HParams):
+    """(critic', actor') after one full (delayed) TD3 update on ``r + weight * r_in_eta``,
+    differentiable w.r.t. ``eta``. With the same ``key`` it is ``td3_update(...,
+    delayed_step=True)``'s critic and actor (up to the look-ahead's ``eps_root``)."""
+    reward = hp.reward_scale * (batch.reward
+                                + weight * intrinsic_reward(lcfg, eta, batch.obs, batch.action))
+
+    def loss_fn(c, r):
+        y = td3_lib.critic_target(nets, params, batch, r, key, hp)
+        return td3_lib.critic_loss(c, nets, batch, y)[0]
+
+    c_grad = reward_sensitive_critic_grad(loss_fn, nets.critic.apply, params.critic, batch,
+                                          reward)
+    critic1 = _lookahead_adam_step(params.critic, c_grad, opt.critic)
+    a_grad = jax.grad(td3_lib.actor_loss)(params.actor, nets, critic1, batch.obs)
+    actor1 = _lookahead_adam_step(params.actor, a_grad, opt.actor)
+    return critic1, actor1
+
+
+def td3_lookahead_objective(eta, lcfg: LIRConfig, weight, nets: TD3Nets, params: TD3Params,
+                            opt: TD3OptState, q_ex_critic, batch: Transition, key: jax.Array,
+                            hp: TD3HParams):
+    """J_ex(theta'(eta)) = mean_s min_i Q_ex_i(s, mu_theta'(s)) after one TD3 critic+actor step
+    on ``r + weight * r_in_eta``. ``key`` splits as in ``lookahead_objective``; its first half is
+    the update's key (TD3's target smoothing noise), the second is unused (mu is deterministic)."""
+    k_update, _ = jax.random.split(key)
+    _, actor1 = td3_lookahead_update(eta, lcfg, weight, nets, params, opt, batch, k_update, hp)
+    a = nets.actor.apply(actor1, batch.obs)
+    return jnp.mean(nets.critic.apply(q_ex_critic, batch.obs, a).min(axis=-1))
+
+
+def td3_meta_gradient(eta, lcfg: LIRConfig, weight, nets: TD3Nets, params: TD3Params,
+                      opt: TD3OptState, q_ex_critic, batch: Transition, key: jax.Array,
+                      hp: TD3HParams):
+    """TD3: (J_ex(theta'(eta)), dJ_ex/d eta)."""
+    return jax.value_and_grad(td3_lookahead_objective)(eta, lcfg, weight, nets, params, opt,
+                                                       q_ex_critic, batch, key, hp)
+
+
+# ---- PPO ------------------------------------------------------------------------------------
+class PPOMetaBatch(NamedTuple):
+    """What the PPO look-ahead needs from a rollout (all rows [T, N] / [T, N, .])."""
+
+    rollout: Rollout
+    value: jax.Array
+    """V(s_t) of the agent's value network (no gradient)."""
+    next_value: jax.Array
+    """V(s'_t) of the true next observation."""
+    adv_ex: jax.Array
+    """Extrinsic advantages (GAE of reward_scale * r under V_ex)."""
+    rows: jax.Array
+    """[B] flat row indices of the look-ahead minibatch."""
+
+
+def ppo_lookahead_policy(eta, lcfg: LIRConfig, weight, ppo: PPO, params, opt, stats,
+                         mb: PPOMetaBatch, key: jax.Array, hp: PPOHParams):
+    """The policy parameters after one PPO minibatch step on ``r + weight * r_in_eta``
+    (clipped surrogate + value + entropy loss of ``ppo.loss``, global-norm clip, Adam from
+    ``opt``), differentiable w.r.t. ``eta`` through the GAE of the mixed reward."""
+    ro = mb.rollout
+    r_in = intrinsic_reward(lcfg, eta, ro.obs, jnp.tanh(ro.u))
+    reward = hp.reward_scale * (ro.reward + weight * r_in)
+    adv, target = gae(reward, mb.value, mb.next_value, ro.terminated, ro.done, ppo.cfg.discount,
+                      hp.gae_lambda)
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])[mb.rows]
+    batch = PPOBatch(flat(ro.obs), flat(ro.u), flat(ro.log_prob), flat(adv), flat(target))
+    grads, _ = jax.grad(ppo.loss, has_aux=True)(params, stats, batch, key, hp)
+    grads, _ = clip_by_global_norm(grads, hp.max_grad_norm)
+    return _lookahead_adam_step(params, grads, opt).policy
+
+
+def ppo_lookahead_objective(eta, lcfg: LIRConfig, weight, ppo: PPO, params, opt, stats,
+                            mb: PPOMetaBatch, key: jax.Array, hp: PPOHParams):
+    """LIRPG's J_ex(theta'(eta)) = mean_b exp(log pi_theta'(u_b|s_b) - log pi_old(u_b|s_b)) *
+    A_ex_b on the look-ahead minibatch (``key``: the update's entropy sample)."""
+    policy1 = ppo_lookahead_policy(eta, lcfg, weight, ppo, params, opt, stats, mb, key, hp)
+    ro = mb.rollout
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])[mb.rows]
+    loc, scale = ppo.policy_net.apply(policy1, ppo.normalize(stats, flat(ro.obs)))
+    ratio = jnp.exp(normal_log_prob(flat(ro.u), loc, scale) - flat(ro.log_prob))
+    return jnp.mean(ratio * flat(mb.adv_ex))
+
+
+def ppo_meta_gradient(eta, lcfg: LIRConfig, weight, ppo: PPO, params, opt, stats,
+                      mb: PPOMetaBatch, key: jax.Array, hp: PPOHParams):
+    """PPO: (J_ex(theta'(eta)), dJ_ex/d eta)."""
+    return jax.value_and_grad(ppo_lookahead_objective)(eta, lcfg, weight, ppo, params, opt,
+                                                       stats, mb, key, hp)
+
+
+def ppo_extrinsic_value_update(ppo: PPO, v_ex: ExtrinsicCritic, stats, ro: Rollout,
+                               key: jax.Array, hp: PPOHParams, lhp: LIRHParams):
+    """V_ex's regression on the extrinsic GAE targets of a rollout: ``update_epochs`` x
+    ``num_minibatches`` Adam steps on ``0.5 (V_ex(s) - target)^2`` (global-norm clip as PPO).
+    Returns (V_ex, mean loss)."""
+    cfg = ppo.cfg
+    x, nx = ppo.normalize(stats, ro.obs), ppo.normalize(stats, ro.next_obs)
+    value = ppo.value_net.apply(v_ex.critic, x)
+    next_value = ppo.value_net.apply(v_ex.critic, nx)
+    _, target = gae(hp.reward_scale * ro.reward, value, next_value, ro.terminated, ro.done,
+                    cfg.discount, hp.gae_lambda)
+    n, M, B = cfg.steps_per_iteration, cfg.num_minibatches, cfg.minibatch_size
+    rows = (x.reshape((n,) + x.shape[2:]), jax.lax.stop_gradient(target).reshape(n))
+    tx = _adam(lhp.extrinsic_critic_lr)
+
+    def sgd(carry, mb):
+        p, o = carry
+        xb, tb = mb
+        loss, g = jax.value_and_grad(
+            lambda p: 0.5 * jnp.mean(jnp.square(ppo.value_net.apply(p, xb) - tb)))(p)
+        g, _ = clip_by_global_norm(g, hp.max_grad_norm)
+        upd, o = tx.update(g, o, p)
+        return (optax.apply_updates(p, upd), o), loss
+
+    def epoch(carry, k):
+        perm = jax.random.permutation(k, n)
+        mbs = jax.tree_util.tree_map(lambda a: a[perm].reshape((M, B) + a.shape[1:]), rows)
+        return jax.lax.scan(sgd, carry, mbs)
+
+    (p, o), losses = jax.lax.scan(epoch, (v_ex.critic, v_ex.opt),
+                                  jax.random.split(key, cfg.update_epochs))
+    return ExtrinsicCritic(p, (), o), jnp.mean(losses)
+
+
+def ppo_meta_batch(ppo: PPO, value_params, v_ex_params, stats, ro: Rollout, key: jax.Array,
+                   hp: PPOHParams) -> PPOMetaBatch:
+    """The look-ahead's minibatch (``minibatch_size`` random rows) with the agent's values and
+    the extrinsic advantages under V_ex."""
+    x, nx = ppo.normalize(stats, ro.obs), ppo.normalize(stats, ro.next_obs)
+    sg = jax.lax.stop_gradient
+    value, next_value = sg(ppo.value_net.apply(value_params, x)), sg(ppo.value_net.apply(
+        value_params, nx))
+    vx, nvx = ppo.value_net.apply(v_ex_params, x), ppo.value_net.apply(v_ex_params, nx)
+    adv_ex, _ = gae(hp.reward_scale * ro.reward, vx, nvx, ro.terminated, ro.done,
+                    ppo.cfg.discount, hp.gae_lambda)
+    rows = jax.random.permutation(key, ppo.cfg.steps_per_iteration)[:ppo.cfg.minibatch_size]
+    return PPOMetaBatch(ro, value, next_value, sg(adv_ex), rows)
+
+
 @dataclasses.dataclass(frozen=True)
-class LIR:
-    """SAC on r + r_in with a meta-learned intrinsic reward (pure ``init`` / ``train_step`` /
-    ``chunk``)."""
+class LIR(FineTuner):
+    """The agent's own algorithm (SAC, TD3 or PPO) on r + w r_in with a meta-learned intrinsic
+    reward (pure ``init`` / ``train_step`` / ``chunk``)."""
 
     env: Any
     budget: BudgetConfig
     cfg: LIRConfig = LIRConfig()
 
     name = "lir"
-
-    @property
-    def sac(self) -> SAC:
-        """The SAC core with the agent's configuration."""
-        return SAC(self.budget.sac, self.env)
+    algos = ("sac", "td3", "ppo")
 
     def default_hparams(self) -> LIRHParams:
         """Default sweepable scalars."""
         return LIRHParams()
 
-    def init(self, agent_state: TrainState, key: jax.Array, hp: SACHParams = SACHParams(),
+    def init(self, agent_state: Any, key: jax.Array, hp: Any = None,
              mhp: LIRHParams = LIRHParams()):
-        """Fresh intrinsic reward (r_in = 0), Q_ex copied from the agent's critic."""
+        """Fresh intrinsic reward (r_in = 0); Q_ex copied from the agent's critic (PPO: V_ex from
+        the agent's value network)."""
         del hp
         self.budget.validate()
         self.cfg.validate()
@@ -267,50 +463,94 @@ class LIR:
         o, a = self.env.observation_size, self.env.action_size
         eta = IntrinsicReward(tuple(self.cfg.hidden)).init(k_eta, jnp.zeros((1, o)),
                                                            jnp.zeros((1, a)))
-        crit = agent_state.params.critic
-        q_ex = ExtrinsicCritic(crit, agent_state.params.target_critic,
-                               _adam(mhp.extrinsic_critic_lr).init(crit))
+        if self.algo == "ppo":
+            v = agent_state.params.value
+            q_ex = ExtrinsicCritic(v, (), _adam(mhp.extrinsic_critic_lr).init(v))
+        else:
+            crit = agent_state.params.critic
+            q_ex = ExtrinsicCritic(crit, agent_state.params.target_critic,
+                                   _adam(mhp.extrinsic_critic_lr).init(crit))
         method = LIRMethod(eta, _eta_optimizer(self.cfg, mhp.intrinsic_lr).init(eta), q_ex)
         return start_state(agent_state, k_run, method), {}
 
-    def train_step(self, st: ImproveState, hp: SACHParams, mhp: LIRHParams):
-        """Env step, G SAC updates on r + w r_in (each followed by a Q_ex step), meta steps."""
-        sac, ts, m = self.sac, st.ts, st.method
-        nets = sac.nets
+    def _meta_step(self, eta, eta_opt, meta_fn, mhp: LIRHParams, r_in_of):
+        """One ascent step of eta on ``meta_fn(eta) -> (J_ex, dJ_ex/d eta)``."""
+        j, g = meta_fn(eta)
+        neg = jax.tree_util.tree_map(jnp.negative, g)  # ascend J_ex
+        upd, eta_opt = _eta_optimizer(self.cfg, mhp.intrinsic_lr).update(neg, eta_opt, eta)
+        r_in = r_in_of(eta)
+        return (optax.apply_updates(eta, upd), eta_opt), {
+            "meta_j_ex": j, "meta_grad_norm": optax.global_norm(g),
+            "r_in_mean": jnp.mean(r_in), "r_in_std": jnp.std(r_in)}
+
+    def train_step(self, st: ImproveState, hp: Any, mhp: LIRHParams):
+        """SAC / TD3: env step, G updates of the agent's algorithm on r + w r_in (each followed by
+        a Q_ex step), meta steps. PPO: one iteration (see the module docstring)."""
+        if self.algo == "ppo":
+            return self._ppo_iteration(st, hp, mhp)
+        core, ts, m = self.core, st.ts, st.method
+        nets = core.nets
+        if self.algo == "sac":
+            ex_update, meta_gradient_fn = extrinsic_critic_update, meta_gradient
+        else:
+            ex_update, meta_gradient_fn = td3_extrinsic_critic_update, td3_meta_gradient
         key, k_act, k_upd, k_meta = jax.random.split(ts.key, 4)
-        action, _, next_state, buffer = act_and_step(sac, ts, k_act)
+        action, _, next_state, buffer = core.act_and_step(ts, k_act, hp)
 
         def after(params, opt, q_ex, batch, k):
-            q_ex, loss = extrinsic_critic_update(nets, params, q_ex, batch, k, hp, mhp)
+            q_ex, loss = ex_update(nets, params, q_ex, batch, k, hp, mhp)
             return params, opt, q_ex, {"extrinsic_critic_loss": loss}
 
-        params, opt, q_ex, um = sac_updates(sac, ts.params, ts.opt, buffer, k_upd, hp,
-                                            mixed_reward_fn(self.cfg),
-                                            (m.eta, mhp.intrinsic_weight), after, m.q_ex)
+        ts1, q_ex, um = core.learn(ts, buffer, k_upd, hp, mixed_reward_fn(self.cfg),
+                                   (m.eta, mhp.intrinsic_weight), after, m.q_ex)
+        params, opt = ts1.params, ts1.opt
 
         def meta(carry, k):
             eta, eta_opt = carry
             k_s, k_g = jax.random.split(k)
             batch = buffer_sample(buffer, k_s, self.budget.sac.batch_size)
-            j, g = meta_gradient(eta, self.cfg, mhp.intrinsic_weight, nets, params, opt,
-                                 q_ex.critic, batch, k_g, hp)
-            neg = jax.tree_util.tree_map(jnp.negative, g)  # ascend J_ex
-            upd, eta_opt = _eta_optimizer(self.cfg, mhp.intrinsic_lr).update(neg, eta_opt, eta)
-            r_in = intrinsic_reward(self.cfg, eta, batch.obs, batch.action)
-            return (optax.apply_updates(eta, upd), eta_opt), {
-                "meta_j_ex": j, "meta_grad_norm": optax.global_norm(g),
-                "r_in_mean": jnp.mean(r_in), "r_in_std": jnp.std(r_in)}
+            return self._meta_step(
+                eta, eta_opt,
+                lambda e: meta_gradient_fn(e, self.cfg, mhp.intrinsic_weight, nets, params, opt,
+                                           q_ex.critic, batch, k_g, hp),
+                mhp, lambda e: intrinsic_reward(self.cfg, e, batch.obs, batch.action))
 
         (eta, eta_opt), mm = jax.lax.scan(meta, (m.eta, m.eta_opt),
                                           jax.random.split(k_meta, self.cfg.meta_updates_per_step))
         metrics = step_metrics(next_state, um)
         metrics.update(jax.tree_util.tree_map(jnp.mean, mm))
-        ts = advance(ts, key, params, opt, buffer, next_state, self.budget.sac.num_envs)
+        ts = advance(ts1, key, params, opt, buffer, next_state, self.budget.sac.num_envs)
         return st._replace(ts=ts, method=LIRMethod(eta, eta_opt, q_ex)), metrics
 
-    def chunk(self, st: ImproveState, hp: SACHParams = SACHParams(),
-              mhp: LIRHParams = LIRHParams()):
-        """``steps_per_chunk`` train steps (``lax.scan``), then the common evaluation."""
-        st, m = jax.lax.scan(lambda s, _: self.train_step(s, hp, mhp), st, None,
-                             length=self.budget.sac.steps_per_chunk)
-        return finish_chunk(self.sac, st, dict(m))
+    def _ppo_iteration(self, st: ImproveState, hp: Any, mhp: LIRHParams):
+        core = PPOLearner(self.budget.sac, self.env, mixed_reward_fn(self.cfg))
+        ppo, ts, m = core.agent, st.ts, st.method
+        key, k_roll, k_upd, k_meta, k_vex = jax.random.split(ts.key, 5)
+        env_state, ro, _ = core.rollout(ts, k_roll)
+        stats = core.statistics(ts, ro)  # the statistics the update normalises with
+
+        def meta(carry, k):
+            eta, eta_opt = carry
+            k_rows, k_g = jax.random.split(k)
+            mb = ppo_meta_batch(ppo, ts.params.value, m.q_ex.critic, stats, ro, k_rows, hp)
+            return self._meta_step(
+                eta, eta_opt,
+                lambda e: ppo_meta_gradient(e, self.cfg, mhp.intrinsic_weight, ppo, ts.params,
+                                            ts.opt, stats, mb, k_g, hp),
+                mhp, lambda e: intrinsic_reward(self.cfg, e, ro.obs, jnp.tanh(ro.u)))
+
+        (eta, eta_opt), mm = jax.lax.scan(meta, (m.eta, m.eta_opt),
+                                          jax.random.split(k_meta, self.cfg.meta_updates_per_step))
+        # The policy update with the intrinsic reward the rollout was judged by (as LIRPG).
+        ts, metrics = core.update(ts, env_state, ro, k_upd, hp, (m.eta, mhp.intrinsic_weight))
+        v_ex, v_loss = ppo_extrinsic_value_update(ppo, m.q_ex, stats, ro, k_vex, hp, mhp)
+        metrics.update(jax.tree_util.tree_map(jnp.mean, mm))
+        metrics["extrinsic_critic_loss"] = v_loss
+        ts = ts._replace(key=key)
+        return st._replace(ts=ts, method=LIRMethod(eta, eta_opt, v_ex)), metrics
+
+    def chunk(self, st: ImproveState, hp: Any = None, mhp: LIRHParams = LIRHParams()):
+        """``steps_per_chunk`` train steps (PPO: iterations) under ``lax.scan``, then the common
+        evaluation."""
+        hp = self.agent_hparams(hp)
+        return self.run_chunk(lambda s: self.train_step(s, hp, mhp), st)

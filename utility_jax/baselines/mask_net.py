@@ -8,10 +8,12 @@ learns to blind wherever the agent's choice does not matter for the return and t
 action where it does. The importance of a step is the probability of *not* blinding,
 ``P(keep | s_t)``; RICE's critical state of a trajectory is its most important step.
 
-The agent is used as a black box: its action is the deterministic ``tanh(mean)`` of the SAC actor
-(as RICE's code calls ``predict(deterministic=True)``), or a sample of it if
-``MaskConfig.deterministic_agent`` is False. The task reward is the env's reward as the learner
-sees it (the delayed reward on delayed tasks).
+The agent is used as a black box: its action is its deterministic action (SAC: ``tanh(mean)``,
+TD3: ``mu(s)``, PPO: ``tanh(loc)``; as RICE's code calls ``predict(deterministic=True)``), or its
+exploration policy's action if ``MaskConfig.deterministic_agent`` is False. ``agent`` arguments
+are the SAC modules (``SACNets``, with SAC actor parameters) or any base-agent object of
+``utility_jax.agents.algos`` (SAC, TD3, PPO, with ``actor_params(agent, ts)``). The task reward
+is the env's reward as the learner sees it (the delayed reward on delayed tasks).
 
 Training is a pure function: ``iterations`` x (rollout of ``num_envs`` envs for ``rollout_steps``
 steps under ``lax.scan``, GAE, ``epochs`` x ``minibatches`` clipped-PPO updates), all in one
@@ -28,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from utility_jax.agents.algos import policy_fn
 from utility_jax.agents.networks import MLP
 from utility_jax.agents.sac import SACNets, policy_mode, policy_sample
 
@@ -125,20 +128,24 @@ def importance(cfg: MaskConfig, mask_params, obs: jax.Array) -> jax.Array:
     return jax.nn.sigmoid(keep_logit(cfg, mask_params, obs))
 
 
-def agent_action(sac_nets: SACNets, actor_params, obs: jax.Array, key: jax.Array,
+def agent_action(agent: Any, actor_params, obs: jax.Array, key: jax.Array,
                  deterministic: bool) -> jax.Array:
-    """The agent's action: tanh(mean) or a sample of its policy."""
-    if deterministic:
-        return policy_mode(sac_nets, actor_params, obs)
-    return policy_sample(sac_nets, actor_params, obs, key)[0]
+    """The agent's action: its deterministic action or its exploration policy's.
+
+    ``agent``: ``SACNets`` (SAC actor parameters) or a base-agent object (SAC, TD3, PPO)."""
+    if isinstance(agent, SACNets):
+        if deterministic:
+            return policy_mode(agent, actor_params, obs)
+        return policy_sample(agent, actor_params, obs, key)[0]
+    return policy_fn(agent, deterministic)(actor_params, obs, key)
 
 
-def masked_action(cfg: MaskConfig, sac_nets: SACNets, actor_params, mask_params, obs: jax.Array,
+def masked_action(cfg: MaskConfig, agent: Any, actor_params, mask_params, obs: jax.Array,
                   key: jax.Array):
     """The masked agent's action for obs [N, O]: the agent's where keep ~ Bernoulli(P(keep)),
     uniform in [-1, 1]^A where blinded. Returns (action [N, A], keep [N] in {0,1}, logit [N])."""
     k_a, k_m, k_r = jax.random.split(key, 3)
-    a = agent_action(sac_nets, actor_params, obs, k_a, cfg.deterministic_agent)
+    a = agent_action(agent, actor_params, obs, k_a, cfg.deterministic_agent)
     logit = keep_logit(cfg, mask_params, obs)
     keep = (jax.random.uniform(k_m, logit.shape) < jax.nn.sigmoid(logit)).astype(jnp.float32)
     rand = jax.random.uniform(k_r, a.shape, minval=-1.0, maxval=1.0)
@@ -190,7 +197,7 @@ def _gae(ro: _Rollout, discount: float, lam: float) -> jax.Array:
     return adv
 
 
-def train_mask(env, sac_nets: SACNets, actor_params, key: jax.Array,
+def train_mask(env, agent: Any, actor_params, key: jax.Array,
                cfg: MaskConfig = MaskConfig(), hp: MaskHParams = MaskHParams()):
     """Train the mask network of the agent ``actor_params`` on ``env`` (pure, jittable).
 
@@ -209,7 +216,7 @@ def train_mask(env, sac_nets: SACNets, actor_params, key: jax.Array,
 
     def rollout_step(carry, k):
         state, p = carry
-        action, keep, logit = masked_action(cfg, sac_nets, actor_params, p.mask, state.obs, k)
+        action, keep, logit = masked_action(cfg, agent, actor_params, p.mask, state.obs, k)
         nxt = jax.vmap(env.step)(state, action)
         value = nets.value.apply(p.value, state.obs)[..., 0]
         next_value = nets.value.apply(p.value, nxt.info["next_obs"])[..., 0]
@@ -265,7 +272,7 @@ def train_mask(env, sac_nets: SACNets, actor_params, key: jax.Array,
     return ms.params, metrics
 
 
-def mask_fidelity(env, sac_nets: SACNets, actor_params, mask_params, key: jax.Array,
+def mask_fidelity(env, agent: Any, actor_params, mask_params, key: jax.Array,
                   cfg: MaskConfig = MaskConfig(), episodes: int = 16) -> dict:
     """Ground-truth return of the agent and of the masked agent on ``episodes`` fresh episodes
     (the same initial states), and the masked agent's blinding rate. A faithful mask keeps the
@@ -277,9 +284,9 @@ def mask_fidelity(env, sac_nets: SACNets, actor_params, mask_params, key: jax.Ar
         def step(carry, kk):
             state, ret, alive, blinds, steps = carry
             if masked:
-                a, keep, _ = masked_action(cfg, sac_nets, actor_params, mask_params, state.obs, kk)
+                a, keep, _ = masked_action(cfg, agent, actor_params, mask_params, state.obs, kk)
             else:
-                a = agent_action(sac_nets, actor_params, state.obs, kk, cfg.deterministic_agent)
+                a = agent_action(agent, actor_params, state.obs, kk, cfg.deterministic_agent)
                 keep = jnp.ones(episodes)
             state = jax.vmap(env.step)(state, a)
             ret = ret + alive * state.info["dense_reward"]

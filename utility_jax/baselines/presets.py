@@ -1,12 +1,16 @@
 """Named method configurations matching the agent presets of ``utility_jax.presets``:
 ``tiny`` (tests, seconds on CPU), ``cpu`` (minutes on 2 cores), ``gpu`` (paper scale, one GPU).
 
-``method_config(method, preset)`` gives the static configuration of a method (``None`` for SAC
-continued); the improvement budget itself is a ``BudgetConfig`` built from the agent's config.
+``method_config(method, preset, algo)`` gives the static configuration of a method (``None`` for
+"<agent> continued") for an agent trained by ``algo``; the improvement budget itself is a
+``BudgetConfig`` built from the agent's config. The configurations are the same for every
+algorithm except where ``ALGO_PRESETS`` overrides one (PPO's SIL: more SIL updates per train
+step, since a PPO train step is a whole iteration).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 from utility_jax.baselines.improve import ALIASES, METHODS
@@ -45,12 +49,25 @@ METHOD_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def method_config(method: str, preset: str) -> Any:
-    """The static configuration of ``method`` (a name of ``METHODS`` or an alias) in ``preset``."""
+ALGO_PRESETS: dict[tuple[str, str, str], dict[str, Any]] = {
+    # A PPO train step is one iteration (cpu: 4 epochs x 8 minibatches, gpu: 4 x 32 gradient
+    # steps): about one SIL update per 8 PPO steps, the off-policy variants' gpu ratio (one SIL
+    # update per G = 8 agent updates).
+    ("ppo", "cpu", "sil"): {"updates_per_step": 4},
+    ("ppo", "gpu", "sil"): {"updates_per_step": 16},
+}
+"""(algo, preset, method) -> fields of the method's configuration that differ for that agent."""
+
+
+def method_config(method: str, preset: str, algo: str = "sac") -> Any:
+    """The static configuration of ``method`` (a name of ``METHODS`` or an alias) in ``preset``
+    for an agent trained by ``algo`` (sac, td3, ppo)."""
     name = ALIASES.get(method, method)
     if name not in METHODS:
         raise ValueError(f"unknown improvement method {method!r}; choose one of "
                          f"{', '.join(sorted(METHODS))}")
     if preset not in METHOD_PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(METHOD_PRESETS)}")
-    return METHOD_PRESETS[preset][name]
+    cfg = METHOD_PRESETS[preset][name]
+    over = ALGO_PRESETS.get((algo, preset, name))
+    return dataclasses.replace(cfg, **over) if over else cfg

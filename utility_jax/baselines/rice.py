@@ -6,8 +6,9 @@ critical states found by its mask-network explanation, with an RND exploration b
    states, score every step with the importance P(not blind | s_t), and keep the most important
    step of each trajectory: its full env state (physics, observation, step counter, delay
    accumulator), observation and the agent's action there form the initial critical-state pool.
-2. **Refinement** (``RICE``): SAC fine-tuning of the agent on ``r + 0.01 * RND bonus``. Whenever an
-   episode of a training env ends, the next episode starts, with probability ``reset_prob``
+2. **Refinement** (``RICE``): fine-tuning of the agent **with its own algorithm** (SAC, TD3 or
+   PPO, chosen by the agent config in ``BudgetConfig.sac``) on ``r + 0.01 * RND bonus``. Whenever
+   an episode of a training env ends, the next episode starts, with probability ``reset_prob``
    (p = 0.5), from a critical state drawn uniformly from the pool, restored exactly (the rest of
    that episode is the remaining ``T - t`` steps, and the delayed-reward accumulator continues
    where the original trajectory left it); otherwise from the env's normal initial distribution
@@ -18,14 +19,21 @@ critical states found by its mask-network explanation, with an RND exploration b
    states always come from recent fresh trajectories of the current policy and cost no extra env
    steps.
 
+   * SAC / TD3 (off-policy): one train step = one vector env step of the agent's exploration
+     policy (restarts applied to the envs whose episode ended), one RND predictor step on the
+     states just reached, then the agent's G updates on the continued replay buffer with the
+     bonus applied at sample time (current predictor, normalised per batch).
+   * PPO (RICE's own setting, on-policy): one train step = one PPO iteration; the restarts happen
+     inside the rollout (the next rollout step starts from the restored state; GAE is cut at the
+     episode end as usual), the bonus of every rollout transition is computed with the predictor
+     as it was during the rollout (normalised over the rollout batch), then the RND predictor
+     steps on the rollout's next states and the agent's PPO update runs on
+     ``r + 0.01 * bonus``. The RND inputs are whitened with the agent's running observation
+     statistics (no replay buffer).
+
 ``critical_pairs`` exports the explanation's critical states as state-action pairs (obs [K, O],
 actions [K, A]), the same format as UTILITY's misleading set C, for the "RICE + constraint"
 fidelity variant.
-
-TODO(issue 6, item 4, "RICE + constraint"): wire ``critical_pairs(explanation.pool)`` into the
-constraint-only variant of ``utility_jax.improve`` (build the cost with
-``utility_jax.explain.cost.make_cost(obs, action, ok, data_obs, data_action, data_valid)`` from
-these pairs instead of the misleading pairs) once that module exposes a constraint-only entry.
 """
 
 from __future__ import annotations
@@ -36,19 +44,17 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from utility_jax.agents.sac import SACHParams, SACNets
-from utility_jax.agents.train import SAC, TrainState
+from utility_jax.agents.ppo import PPOTrainState
 from utility_jax.baselines.common import (
     BudgetConfig,
+    FineTuner,
     ImproveState,
-    act_and_step,
     advance,
-    finish_chunk,
-    sac_updates,
     start_state,
     step_metrics,
     tree_select,
 )
+from utility_jax.baselines.learners import PPOLearner
 from utility_jax.baselines.mask_net import (
     MaskConfig,
     MaskHParams,
@@ -240,17 +246,19 @@ def restore_critical(live_state, pool: CriticalPool, idx: jax.Array, use: jax.Ar
     return tree_select(use, cand, live_state)
 
 
-def critical_rollout(env, sac_nets: SACNets, actor_params, mask_params, key: jax.Array,
+def critical_rollout(env, agent: Any, actor_params, mask_params, key: jax.Array,
                      n: int, mask_cfg: MaskConfig = MaskConfig()) -> CriticalPool:
     """The critical state of each of ``n`` fresh trajectories of the agent: roll out
-    ``episode_length`` steps, keep the most important step of each first episode."""
+    ``episode_length`` steps, keep the most important step of each first episode.
+
+    ``agent``: ``SACNets`` or a base-agent object (see ``mask_net.agent_action``)."""
     k_env, k_run = jax.random.split(key)
     s0 = jax.vmap(env.reset)(jax.random.split(k_env, n))
     tr = tracker_init(s0, env.action_size, jnp.ones(n))
 
     def step(carry, k):
         state, tr = carry
-        a = agent_action(sac_nets, actor_params, state.obs, k, mask_cfg.deterministic_agent)
+        a = agent_action(agent, actor_params, state.obs, k, mask_cfg.deterministic_agent)
         tr = track(tr, state, a, importance(mask_cfg, mask_params, state.obs))
         nxt = jax.vmap(env.step)(state, a)
         tr = tr._replace(from_rho=tr.from_rho * (1.0 - nxt.done))  # first episode only
@@ -260,19 +268,22 @@ def critical_rollout(env, sac_nets: SACNets, actor_params, mask_params, key: jax
     return pool_from_tracker(tr)
 
 
-def rice_explain(env, sac_nets: SACNets, actor_params, key: jax.Array,
+def rice_explain(env, agent: Any, actor_params, key: jax.Array,
                  cfg: RICEConfig = RICEConfig(), hp: RICEHParams = RICEHParams()
                  ) -> RICEExplanation:
     """Mask network of the agent plus the critical states of ``pool_size`` fresh trajectories.
+
+    ``agent``: ``SACNets`` (with SAC actor parameters) or a base-agent object of any algorithm
+    (with ``actor_params(agent, ts)``); see ``mask_net.agent_action``.
 
     Env steps spent: ``cfg.mask.env_steps + cfg.pool_size * env.episode_length`` (see
     ``explain_env_steps``); the fidelity diagnostic's episodes are evaluation, not counted."""
     cfg.validate()
     k_mask, k_pool, k_fid = jax.random.split(key, 3)
-    mask_params, curves = train_mask(env, sac_nets, actor_params, k_mask, cfg.mask, hp.mask)
-    pool = critical_rollout(env, sac_nets, actor_params, mask_params.mask, k_pool,
+    mask_params, curves = train_mask(env, agent, actor_params, k_mask, cfg.mask, hp.mask)
+    pool = critical_rollout(env, agent, actor_params, mask_params.mask, k_pool,
                             cfg.pool_size, cfg.mask)
-    fid = mask_fidelity(env, sac_nets, actor_params, mask_params.mask, k_fid, cfg.mask,
+    fid = mask_fidelity(env, agent, actor_params, mask_params.mask, k_fid, cfg.mask,
                         cfg.fidelity_episodes)
     return RICEExplanation(mask_params, pool, {"mask_training": curves, "fidelity": fid})
 
@@ -282,39 +293,74 @@ def explain_env_steps(cfg: RICEConfig, episode_length: int) -> int:
     return cfg.mask.env_steps + cfg.pool_size * episode_length
 
 
+def critical_restarts(cfg: RICEConfig, action_size: int, mask_params, pool: CriticalPool,
+                      tracker: CriticalTracker, state, action: jax.Array, next_state,
+                      keys: tuple[jax.Array, jax.Array, jax.Array], reset_prob):
+    """RICE's mixed initial states for one vector env step ``state --action--> next_state``.
+
+    Scores ``state`` with the mask network (the tracker keeps each tracked episode's most
+    important step), pushes the critical state of every tracked episode that just ended into the
+    pool (``refresh_pool``), and restarts each env whose episode ended from a uniformly drawn
+    pool state with probability ``reset_prob`` (else keeps its auto-reset). ``keys`` = (coin,
+    pool index, auto-reset keys). Returns ``(env_state the next step starts from, pool, tracker,
+    use [N] (restarted from a critical state), done [N])``."""
+    k_u, k_idx, k_rng = keys
+    n = state.obs.shape[0]
+    imp = importance(cfg.mask, mask_params, state.obs)
+    tracker = track(tracker, state, action, imp)
+    done = next_state.done > 0
+    if cfg.refresh_pool:
+        pool = pool_push(pool, tracker, done & (tracker.from_rho > 0))
+    use = done & (jax.random.uniform(k_u, (n,)) < reset_prob) & (pool.size > 0)
+    idx = jax.random.randint(k_idx, (n,), 0, jnp.maximum(pool.size, 1))
+    env_state = restore_critical(next_state, pool, idx, use, jax.random.split(k_rng, n))
+    fresh = tracker_init(env_state, action_size, jnp.ones(n))
+    tracker = tree_select(done, fresh._replace(from_rho=1.0 - use.astype(jnp.float32)), tracker)
+    return env_state, pool, tracker, use, done
+
+
+def _obs_whitening(agent_state) -> tuple[jax.Array, jax.Array]:
+    """RND input whitening from the agent's state: its replay buffer's filled rows (SAC, TD3) or
+    its running observation statistics (PPO)."""
+    if isinstance(agent_state, PPOTrainState):
+        st = agent_state.obs_stats
+        seen = st.count > 0
+        var = jnp.where(seen, st.m2 / jnp.maximum(st.count, 1.0), 1.0)
+        return jnp.where(seen, st.mean, 0.0), jnp.maximum(jnp.sqrt(var), 1e-6)
+    buf = agent_state.buffer
+    valid = jnp.arange(buf.capacity) < buf.size
+    return whitening_from_rows(buf.data.next_obs, valid)
+
+
 @dataclasses.dataclass(frozen=True)
-class RICE:
-    """RICE's improvement stage on the SAC core (pure ``init`` / ``train_step`` / ``chunk``)."""
+class RICE(FineTuner):
+    """RICE's improvement stage (pure ``init`` / ``train_step`` / ``chunk``), fine-tuning with the
+    agent's own algorithm: SAC, TD3 (off-policy train steps) or PPO (iterations)."""
 
     env: Any
     budget: BudgetConfig
     cfg: RICEConfig = RICEConfig()
 
     name = "rice"
-
-    @property
-    def sac(self) -> SAC:
-        """The SAC core with the agent's configuration."""
-        return SAC(self.budget.sac, self.env)
+    algos = ("sac", "td3", "ppo")
 
     def default_hparams(self) -> RICEHParams:
         """Default sweepable scalars."""
         return RICEHParams()
 
-    def init(self, agent_state: TrainState, key: jax.Array, hp: SACHParams = SACHParams(),
+    def init(self, agent_state: Any, key: jax.Array, hp: Any = None,
              mhp: RICEHParams = RICEHParams()):
         """Explanation of the agent, then the refinement's state (RND whitened with the agent's
-        buffer; envs continue from the agent's env states, whose current episodes are not
-        tracked since they did not start under the refinement). Returns (state, info)."""
+        buffer or observation statistics; envs continue from the agent's env states, whose
+        current episodes are not tracked since they did not start under the refinement).
+        Returns (state, info)."""
         del hp
         self.budget.validate()
         self.cfg.validate()
-        sac = self.sac
+        core = self.core
         k_exp, k_rnd, k_run = jax.random.split(key, 3)
-        expl = rice_explain(self.env, sac.nets, agent_state.params.actor, k_exp, self.cfg, mhp)
-        buf = agent_state.buffer
-        valid = jnp.arange(buf.capacity) < buf.size
-        mean, std = whitening_from_rows(buf.data.next_obs, valid)
+        expl = rice_explain(self.env, core.agent, core.actor(agent_state), k_exp, self.cfg, mhp)
+        mean, std = _obs_whitening(agent_state)
         rnd = rnd_init(k_rnd, self.env.observation_size, self.cfg.rnd, mhp.rnd, mean, std)
         n = self.budget.sac.num_envs
         tracker = tracker_init(agent_state.env_state, self.env.action_size, jnp.zeros(n))
@@ -323,42 +369,65 @@ class RICE:
                          explain_env_steps(self.cfg, self.env.episode_length))
         return st, expl.metrics
 
-    def train_step(self, st: ImproveState, hp: SACHParams, mhp: RICEHParams):
-        """One vector env step (critical-state importance tracked, episode starts mixed), an RND
-        predictor update on the states just reached, G SAC updates on r + weight * bonus."""
-        sac, ts, m = self.sac, st.ts, st.method
+    def train_step(self, st: ImproveState, hp: Any, mhp: RICEHParams):
+        """SAC / TD3: one vector env step (critical-state importance tracked, episode starts
+        mixed), an RND predictor update on the states just reached, G updates of the agent's
+        algorithm on r + weight * bonus. PPO: one iteration (see the module docstring)."""
+        if self.algo == "ppo":
+            return self._ppo_iteration(st, hp, mhp)
+        core, ts, m = self.core, st.ts, st.method
         n = self.budget.sac.num_envs
         key, k_act, k_upd, k_u, k_idx, k_rng = jax.random.split(ts.key, 6)
-        action, _, next_state, buffer = act_and_step(sac, ts, k_act)
-        imp = importance(self.cfg.mask, m.mask_params, ts.env_state.obs)
-        tracker = track(m.tracker, ts.env_state, action, imp)
-
-        done = next_state.done > 0
-        pool = m.pool
-        if self.cfg.refresh_pool:
-            pool = pool_push(pool, tracker, done & (tracker.from_rho > 0))
-        use = done & (jax.random.uniform(k_u, (n,)) < mhp.reset_prob) & (pool.size > 0)
-        idx = jax.random.randint(k_idx, (n,), 0, jnp.maximum(pool.size, 1))
-        env_state = restore_critical(next_state, pool, idx, use, jax.random.split(k_rng, n))
-        fresh = tracker_init(env_state, self.env.action_size, jnp.ones(n))
-        tracker = tree_select(done, fresh._replace(from_rho=1.0 - use.astype(jnp.float32)),
-                              tracker)
-
+        action, _, next_state, buffer = core.act_and_step(ts, k_act, hp)
+        env_state, pool, tracker, use, done = critical_restarts(
+            self.cfg, self.env.action_size, m.mask_params, m.pool, m.tracker, ts.env_state,
+            action, next_state, (k_u, k_idx, k_rng), mhp.reset_prob)
         rnd, bonus_before = rnd_update(m.rnd, next_state.info["next_obs"], self.cfg.rnd, mhp.rnd)
-        params, opt, _, um = sac_updates(sac, ts.params, ts.opt, buffer, k_upd, hp,
-                                         bonus_reward_fn(self.cfg.rnd), (rnd, mhp.rnd.weight))
+        ts1, _, um = core.learn(ts, buffer, k_upd, hp, bonus_reward_fn(self.cfg.rnd),
+                                (rnd, mhp.rnd.weight))
         metrics = step_metrics(next_state, um)
         metrics.update(rnd_raw_bonus=bonus_before,
                        critical_starts=jnp.sum(use.astype(jnp.float32)),
                        episode_ends=jnp.sum(done.astype(jnp.float32)),
                        pool_importance=jnp.mean(pool.importance))
-        ts = advance(ts, key, params, opt, buffer, env_state, n)
+        ts = advance(ts1, key, ts1.params, ts1.opt, buffer, env_state, n)
         return st._replace(ts=ts, method=RICEMethod(m.mask_params, pool, tracker, rnd)), metrics
 
-    def chunk(self, st: ImproveState, hp: SACHParams = SACHParams(),
-              mhp: RICEHParams = RICEHParams()):
-        """``steps_per_chunk`` train steps (``lax.scan``), then the common evaluation."""
-        st, m = jax.lax.scan(lambda s, _: self.train_step(s, hp, mhp), st, None,
-                             length=self.budget.sac.steps_per_chunk)
-        m = dict(m)
-        return finish_chunk(self.sac, st, m)
+    def ppo_rollout(self, st: ImproveState, key: jax.Array, mhp: RICEHParams):
+        """PPO: the rollout of one iteration with critical-state restarts inside it. Returns
+        ``(env_state, Rollout [T, N], pool, tracker, [critical starts, episode ends])``."""
+        m = st.method
+        core = PPOLearner(self.budget.sac, self.env)
+
+        def hook(hc, state, u, nxt, k):
+            pool, tracker, counts = hc
+            env_state, pool, tracker, use, done = critical_restarts(
+                self.cfg, self.env.action_size, m.mask_params, pool, tracker, state,
+                jnp.tanh(u), nxt, tuple(jax.random.split(k, 3)), mhp.reset_prob)
+            counts = counts + jnp.stack([jnp.sum(use), jnp.sum(done)]).astype(jnp.float32)
+            return env_state, (pool, tracker, counts)
+
+        env_state, ro, (pool, tracker, counts) = core.rollout(
+            st.ts, key, hook, (m.pool, m.tracker, jnp.zeros(2, jnp.float32)))
+        return env_state, ro, pool, tracker, counts
+
+    def _ppo_iteration(self, st: ImproveState, hp: Any, mhp: RICEHParams):
+        """One PPO iteration with critical-state restarts inside the rollout and the RND bonus."""
+        core = PPOLearner(self.budget.sac, self.env, bonus_reward_fn(self.cfg.rnd))
+        ts, m = st.ts, st.method
+        key, k_roll, k_upd = jax.random.split(ts.key, 3)
+        env_state, ro, pool, tracker, counts = self.ppo_rollout(st, k_roll, mhp)
+        # The bonus of the rollout's transitions: the predictor as it was during the rollout.
+        ts, metrics = core.update(ts, env_state, ro, k_upd, hp, (m.rnd, mhp.rnd.weight))
+        rnd, bonus_before = rnd_update(m.rnd, ro.next_obs.reshape(-1, ro.next_obs.shape[-1]),
+                                       self.cfg.rnd, mhp.rnd)
+        metrics.update(rnd_raw_bonus=bonus_before, critical_starts=counts[0],
+                       episode_ends=counts[1], pool_importance=jnp.mean(pool.importance))
+        ts = ts._replace(key=key)
+        return st._replace(ts=ts, method=RICEMethod(m.mask_params, pool, tracker, rnd)), metrics
+
+    def chunk(self, st: ImproveState, hp: Any = None, mhp: RICEHParams = RICEHParams()):
+        """``steps_per_chunk`` train steps (PPO: ``iterations_per_chunk`` iterations) under
+        ``lax.scan``, then the common evaluation."""
+        hp = self.agent_hparams(hp)
+        return self.run_chunk(lambda s: self.train_step(s, hp, mhp), st)
