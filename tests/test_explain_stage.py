@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from utility_jax.envs import make_env
+from utility_jax.envs import TraceCounter, make_env
 from utility_jax.explain import (
     cost_fn,
     explain_preset,
@@ -21,11 +21,15 @@ from utility_jax.explain import (
 @pytest.mark.slow
 def test_run_explanation_on_point_mass_writes_the_report(tmp_path):
     T = 10
-    env = make_env("point_mass", delay=5, episode_length=T)
+    # TraceCounter counts the env-step sites the stage compiles (one per traced scan body).
+    env = TraceCounter(make_env("point_mass", delay=5, episode_length=T))
     # A deliberately non-optimal black-box agent: it heads for the corner (1, 1), not the goal.
     agent = lambda obs, key: jnp.clip((1.0 - obs[:, :2]) / 0.2, -1.0, 1.0)
     cfg = explain_preset("tiny")
     ex = run_explanation(env, agent, cfg, tmp_path, jax.random.PRNGKey(0))
+    # Five env-step programs: demonstrations, pi_hat's warm-up and train steps, the pi_hat
+    # episodes, the Monte-Carlo rollouts (docs/explain.md, "Compile cost").
+    assert env.step_traces == 5, env.step_sites
 
     doc = json.loads((tmp_path / "explanation.json").read_text())
     assert doc["task"] == "point_mass" and doc["top_k"] == 4 and len(doc["pairs"]) == 4

@@ -57,6 +57,11 @@ def test_resume_of_other_task_is_refused(tmp_path):
         run.main(["--resume", str(d), "--task", "ant"])
     with pytest.raises(RunDirError, match="not a run directory"):
         run.main(["--resume", str(tmp_path / "nothing")])
+    # Starting a new run under the name of an existing one is refused, and nothing is touched.
+    before = {p: p.stat().st_mtime_ns for p in d.rglob("*")}
+    with pytest.raises(SystemExit, match=f"--resume {d}"):
+        run.main(TINY + ["--out", str(tmp_path), "--name", "x", "--seeds", "2"])
+    assert {p: p.stat().st_mtime_ns for p in d.rglob("*")} == before
 
 
 def test_impossible_budget_is_refused_before_any_work(tmp_path):

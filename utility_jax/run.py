@@ -43,8 +43,8 @@ class RunArgs:
     preset: Literal["auto", "cpu", "gpu", "tiny"] = "auto"
     """Budget preset; auto picks gpu when JAX sees a GPU, else cpu."""
     agent_algo: Literal["sac", "ppo", "td3"] = "sac"
-    """Algorithm of the base agent that is explained and improved (rice, sil, lir and
-    rice-constraint need a SAC agent)."""
+    """Algorithm of the base agent that is explained and improved (rice, sil and lir fine-tune it
+    with this same algorithm; rice-constraint needs a SAC agent)."""
     seeds: int = 1
     """Number of seeds, vmapped in one compiled program."""
     seed: int = 0
@@ -78,9 +78,10 @@ class RunArgs:
     progress: bool = True
     """Show progress bars."""
     methods: tuple[Method, ...] = ("utility", "sac")
-    """Improvement methods, run one after the other with the same budget: utility, sac (SAC
-    continued), rice, sil, lir; ablations (paper Tables 2-3) shaping-only, constraint-only,
-    shaping-no-diff, rice-constraint."""
+    """Improvement methods, run one after the other with the same budget: utility, sac (the agent's
+    own algorithm continued), rice, sil, lir (for SAC, TD3 and PPO agents, fine-tuning with the
+    agent's algorithm); ablations (paper Tables 2-3) shaping-only, constraint-only,
+    shaping-no-diff, rice-constraint (SAC agents only)."""
     budget_fraction: float = 0.5
     """Cost budget b as a fraction of J_c of --budget-reference."""
     budget_reference: Literal["pi_hat", "demos"] = "pi_hat"
@@ -165,6 +166,11 @@ def main(argv: list[str] | None = None) -> Path:
                              f"{args.agent_algo.upper()} agent; drop it")
         cfg = dataclasses.replace(cfg, **over)
         run_dir = args.out / (args.name or f"{args.task}-{preset}-{time.strftime('%Y%m%d-%H%M%S')}")
+        if (run_dir / "config.json").exists():
+            # Never start a second run over a finished or interrupted one (it would overwrite
+            # its config and mix checkpoints of two configurations).
+            raise SystemExit(f"{run_dir} already holds a run: continue it with --resume {run_dir}, "
+                             "or choose another --name / --out")
     if args.seeds < 1:
         raise SystemExit("--seeds must be >= 1")
     if args.improve_chunks is not None and args.improve_chunks < 1:

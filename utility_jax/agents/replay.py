@@ -60,6 +60,18 @@ def buffer_insert(buffer: ReplayBuffer, rows: Any) -> ReplayBuffer:
     return ReplayBuffer(data, (buffer.pos + n) % cap, jnp.minimum(buffer.size + n, cap))
 
 
+def buffer_recent(buffer: ReplayBuffer, n: int) -> tuple[Any, jax.Array]:
+    """The ``n`` most recently written rows, oldest first, and their validity [n] (1.0 for rows
+    that were written, 0.0 for the part of the window before the buffer's first row)."""
+    cap = buffer.capacity
+    if n > cap:
+        raise ValueError(f"cannot read {n} rows from a buffer of capacity {cap}")
+    ar = jnp.arange(n, dtype=jnp.int32)
+    idx = (buffer.pos - n + ar) % cap
+    valid = (ar >= n - buffer.size).astype(jnp.float32)
+    return jax.tree_util.tree_map(lambda d: d[idx], buffer.data), valid
+
+
 def buffer_sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Any:
     """Uniformly sample `batch_size` rows (with replacement) from the filled part of the buffer."""
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))

@@ -214,13 +214,21 @@ class SAC:
                         ts.env_steps + self.cfg.num_envs)
         return ts, metrics
 
-    def chunk(self, ts: TrainState, hp: SACHParams = SACHParams(), reward_params: Any = None):
-        """steps_per_chunk train steps (lax.scan) then a deterministic evaluation."""
-        self._traced("chunk")
+    def train_steps(self, ts: TrainState, hp: SACHParams = SACHParams(),
+                    reward_params: Any = None):
+        """steps_per_chunk train steps (lax.scan), no evaluation: one env-step site to compile.
+
+        Returns (state, metrics averaged over the steps; ``train_return`` is the last step's)."""
         ts, m = jax.lax.scan(lambda t, _: self.train_step(t, hp, reward_params), ts, None,
                              length=self.cfg.steps_per_chunk)
         metrics = jax.tree_util.tree_map(jnp.mean, m)
         metrics["train_return"] = m["train_return"][-1]
+        return ts, metrics
+
+    def chunk(self, ts: TrainState, hp: SACHParams = SACHParams(), reward_params: Any = None):
+        """steps_per_chunk train steps (lax.scan) then a deterministic evaluation."""
+        self._traced("chunk")
+        ts, metrics = self.train_steps(ts, hp, reward_params)
         key, k_eval = jax.random.split(ts.key)
         ts = ts._replace(key=key)
         metrics.update(self.evaluate(ts.params.actor, k_eval))

@@ -9,6 +9,7 @@ from utility_jax.envs.env import TaskEnv, make_env
 from utility_jax.envs.probes import ACTION_TARGET, point_mass_levels
 from utility_jax.envs.registry import known_tasks, make_task, register_task
 from utility_jax.envs.snapshot import index_state, restore, snapshot, stack_states, tile_state
+from utility_jax.envs.tracing import TraceCounter
 from utility_jax.envs.wrappers import (
     TASK_INFO_KEY,
     AutoReset,
@@ -27,6 +28,7 @@ __all__ = [
     "TASK_INFO_KEY",
     "TaskAdapter",
     "TaskEnv",
+    "TraceCounter",
     "index_state",
     "known_tasks",
     "make_env",

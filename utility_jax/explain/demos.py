@@ -108,6 +108,11 @@ def collect_demos(env, policy: Policy, key: jax.Array, num_trajectories: int,
     return Demos(**out)
 
 
+def take_trajectories(demos: Demos, start: int, stop: int) -> Demos:
+    """Trajectories ``start:stop`` of ``demos`` (every field, snapshots included)."""
+    return jax.tree_util.tree_map(lambda x: x[start:stop], demos)
+
+
 def flatten_pairs(demos: Demos) -> dict:
     """The m * T (s, a) pairs of D as flat arrays (index ``j * T + t``): obs, action, valid,
     dense_reward, reward, traj, step."""

@@ -12,8 +12,12 @@ state-action distribution. Like Zeng et al., the algorithm alternates, warm-star
   1. one SAC *chunk* (``SACConfig.steps_per_chunk`` train steps, same replay buffer) on the relabelled
      reward r_hat (the buffer keeps the ground-truth reward; ``reward_fn`` = r_hat is applied at
      sample time, so r_hat can change between chunks without recompiling);
-  2. fresh stochastic rollouts of pi_hat from the initial-state distribution (``policy_episodes``
-     episodes of T steps, the same horizon as D);
+  2. samples of pi_hat's own state-action distribution: by default (``policy_samples="buffer"``)
+     the learner's most recent T vector steps (T = D's horizon; ``num_envs * T`` rows of the
+     replay buffer, each env contributing T consecutive steps of the stochastic pi_hat, so every
+     time step of an episode is covered equally often), which costs no extra env steps and no
+     extra compiled env-step program; or (``"rollouts"``) ``policy_episodes`` fresh stochastic
+     episodes of T steps from the initial-state distribution;
   3. ``reward_steps`` Adam-with-weight-decay (``optax.adamw``) steps ascending
      J(theta) = mean_D r_hat - mean_{pi_hat} r_hat (per-step means over the valid steps, as in the
      ML-IRL reference code).
@@ -43,6 +47,7 @@ import jax.numpy as jnp
 import optax
 
 from utility_jax.agents.networks import MLP, tanh_gaussian_log_prob_of_action
+from utility_jax.agents.replay import buffer_recent
 from utility_jax.agents.sac import SACHParams
 from utility_jax.agents.train import SAC, SACConfig, TrainState
 from utility_jax.explain.demos import Demos, collect_demos, sac_policy_fn
@@ -88,16 +93,23 @@ class IRLConfig:
                                buffer_size=200_000, learning_starts=6_400,
                                total_env_steps=6_400 + 64 * 50 * 40, steps_per_chunk=50,
                                eval_episodes=16, hidden=(256, 256))
-    """The SAC learner of pi_hat. One ML-IRL iteration = one SAC chunk, so the number of iterations
-    is ``sac.num_chunks``; ``sac.eval_episodes`` deterministic episodes evaluate pi_hat each one."""
+    """The SAC learner of pi_hat. One ML-IRL iteration = ``sac.steps_per_chunk`` SAC train steps
+    (no evaluation inside the iteration), so the number of iterations is ``sac.num_chunks``;
+    ``sac.eval_episodes`` is the number of deterministic episodes the stage evaluates pi_hat on
+    at the end."""
     reward_hidden: tuple[int, ...] = (64, 64)
     """Hidden layer widths of the reward network r_hat."""
     reward_clip: float = 10.0
     """Bound on |r_hat| (smooth clip)."""
     reward_steps: int = 1
     """Reward gradient steps per ML-IRL iteration."""
+    policy_samples: str = "buffer"
+    """Where E_{pi_hat}[r_hat] is estimated: ``"buffer"`` (the learner's last T vector steps,
+    ``sac.num_envs * T`` rows) or ``"rollouts"`` (``policy_episodes`` fresh episodes per
+    iteration; one more env-step program to compile)."""
     policy_episodes: int = 16
-    """Fresh stochastic pi_hat episodes (T steps each) per iteration, for E_{pi_hat}[r_hat]."""
+    """Fresh stochastic pi_hat episodes (T steps each) per iteration, for E_{pi_hat}[r_hat], when
+    ``policy_samples="rollouts"``."""
     bc_steps: int = 0
     """Behaviour-cloning steps of pi_hat on D before the first iteration (0: no warm start)."""
     bc_batch: int = 256
@@ -110,6 +122,9 @@ class IRLConfig:
         self.sac.validate()
         if self.rescale not in ("step", "return"):
             raise ValueError(f"rescale must be 'step' or 'return', got {self.rescale!r}")
+        if self.policy_samples not in ("buffer", "rollouts"):
+            raise ValueError("policy_samples must be 'buffer' or 'rollouts', got "
+                             f"{self.policy_samples!r}")
         for name in ("reward_steps", "policy_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -267,14 +282,20 @@ class MLIRL:
             ts = ts._replace(params=ts.params._replace(actor=actor))
         return IRLState(ts, rp, opt, k_run, jnp.zeros((), jnp.int32))
 
-    def reward_step(self, st: IRLState, demos: Demos, pol: Demos, hp: IRLHParams):
-        """``reward_steps`` adamw steps ascending mean_D r_hat - mean_pi r_hat; returns (state, J)."""
+    def reward_step(self, st: IRLState, demos: Demos, pol, hp: IRLHParams):
+        """``reward_steps`` adamw steps ascending mean_D r_hat - mean_pi r_hat.
+
+        ``pol``: pi_hat's samples, a ``Demos`` or a tuple ``(obs [n, O], action [n, A], weight
+        [n])``. Returns (state, J, gradient norm) of the first step."""
         m, T = demos.num_trajectories, demos.length
         d_obs, d_act = demos.obs.reshape(m * T, -1), demos.action.reshape(m * T, -1)
         d_w = demos.valid.reshape(m * T)
-        n, Tp = pol.num_trajectories, pol.length
-        p_obs, p_act = pol.obs.reshape(n * Tp, -1), pol.action.reshape(n * Tp, -1)
-        p_w = pol.valid.reshape(n * Tp)
+        if isinstance(pol, Demos):
+            n, Tp = pol.num_trajectories, pol.length
+            p_obs, p_act = pol.obs.reshape(n * Tp, -1), pol.action.reshape(n * Tp, -1)
+            p_w = pol.valid.reshape(n * Tp)
+        else:
+            p_obs, p_act, p_w = pol
         net = self.net
         opt = _reward_opt(hp)
 
@@ -293,21 +314,39 @@ class MLIRL:
                          reward_opt=opt_state)
         return st, J[0], gnorm[0]
 
+    def policy_samples(self, ts: TrainState, length: int):
+        """pi_hat's samples from the learner's replay buffer: the rows of its last ``length``
+        vector steps (``(obs, action, weight)``, [num_envs * length] each), the weight 0 for rows
+        of the random warm-up (vector steps before the first train step)."""
+        n_env = self.cfg.sac.num_envs
+        w_rows = n_env * length
+        rows, valid = buffer_recent(ts.buffer, w_rows)
+        lag = (w_rows - 1 - jnp.arange(w_rows)) // n_env  # 0 for the most recent vector step
+        weight = valid * (lag < ts.step).astype(jnp.float32)
+        return rows.obs, rows.action, weight
+
     def iteration(self, st: IRLState, demos: Demos, hp: IRLHParams = IRLHParams()):
-        """One ML-IRL iteration: SAC chunk on r_hat, pi_hat rollouts, reward step(s)."""
-        ts, m = self.sac.chunk(st.sac, hp.sac, st.reward_params)
+        """One ML-IRL iteration: ``steps_per_chunk`` SAC steps on r_hat, pi_hat's samples (the
+        last T vector steps of the learner, or fresh rollouts), reward step(s)."""
+        ts, m = self.sac.train_steps(st.sac, hp.sac, st.reward_params)
         key, k_roll = jax.random.split(st.key)
-        actor = ts.params.actor
-        pf = self.policy_fn()
-        pol = collect_demos(self.env, lambda o, k: pf(actor, o, k), k_roll,
-                            self.cfg.policy_episodes, demos.length, keep_states=False)
+        if self.cfg.policy_samples == "buffer":
+            pol = self.policy_samples(ts, demos.length)
+            stochastic_return = m["train_return"]
+        else:
+            actor = ts.params.actor
+            pf = self.policy_fn()
+            pol = collect_demos(self.env, lambda o, k: pf(actor, o, k), k_roll,
+                                self.cfg.policy_episodes, demos.length, keep_states=False)
+            stochastic_return = jnp.mean(pol.returns())
         st = st._replace(sac=ts, key=key)
         st, J, gnorm = self.reward_step(st, demos, pol, hp)
         metrics = dict(m)
         metrics.update(
             irl_objective=J,
             reward_grad_norm=gnorm,
-            pi_hat_return_stochastic=jnp.mean(pol.returns()),
+            pi_hat_return_stochastic=stochastic_return,
+            env_steps=ts.env_steps,
             iteration=st.iteration + 1,
         )
         return st._replace(iteration=st.iteration + 1), metrics
@@ -319,11 +358,14 @@ class MLIRL:
                             length=self.num_iterations)
 
     # ------------------------------------------------------------------------------------------
-    def imitation_metrics(self, st: IRLState, demos: Demos, key: jax.Array) -> dict:
+    def imitation_metrics(self, st: IRLState, demos: Demos, key: jax.Array | None = None,
+                          eval_returns: jax.Array | None = None) -> dict:
         """How well pi_hat imitates the agent: returns, log-likelihood and action error on D.
 
         ``agent_return``: mean return of D (pi_A); ``pi_hat_return``: deterministic pi_hat on
-        ``sac.eval_episodes`` fresh episodes (same protocol as the SAC evaluation);
+        fresh episodes: ``eval_returns`` [E] if given (the stage passes those of its one pi_hat
+        rollout program), else ``sac.eval_episodes`` episodes run here with ``key`` (the SAC
+        evaluation's protocol);
         ``log_likelihood``: mean over D's valid steps of log pi_hat(a|s) (summed over action dims;
         the actions clipped into [-0.999, 0.999] first, since a deterministic agent's saturated
         actions +-1 have no finite log-density under a tanh-Gaussian), with
@@ -340,7 +382,10 @@ class MLIRL:
         mean, log_std = nets.actor.apply(actor, obs)
         ll = tanh_gaussian_log_prob_of_action(mean, log_std, act, eps=1e-3)
         err = jnp.linalg.norm(jnp.tanh(mean) - act, axis=-1)
-        ev = self.sac.evaluate(actor, key)
+        if eval_returns is None:
+            ev = self.sac.evaluate(actor, key)
+        else:
+            ev = {"eval_return": jnp.mean(eval_returns), "eval_return_std": jnp.std(eval_returns)}
         agent = jnp.mean(demos.returns())
         return dict(
             agent_return=agent,

@@ -255,7 +255,7 @@ def _choose(key, weight: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
 
 
 def build_regression_set(env, policy_fn: PolicyFn, policy_params, demos: Demos, key: jax.Array,
-                         cfg: MCQConfig, rekey=None) -> RegressionSet:
+                         cfg: MCQConfig, rekey=None, pol: Demos | None = None) -> RegressionSet:
     """Draw the states and actions of the regression set and estimate their Monte-Carlo returns.
 
     States: ``round(num_states * demo_state_fraction)`` valid demonstrated states, the rest valid
@@ -263,6 +263,8 @@ def build_regression_set(env, policy_fn: PolicyFn, policy_params, demos: Demos, 
     then shuffled (the last ``heldout_fraction`` of them are held out). Actions per state: its own
     action (the agent's for a demonstrated state, pi_hat's for a rollout state), ``policy_actions``
     pi_hat samples and ``uniform_actions`` uniform samples. ``rekey``: see :func:`mc_returns`.
+    ``pol``: those pi_hat episodes, already collected with snapshots (the explanation stage
+    collects them in its one pi_hat rollout program); if None they are rolled out here.
     """
     cfg.validate()
     if demos.states is None:
@@ -285,11 +287,15 @@ def build_regression_set(env, policy_fn: PolicyFn, policy_params, demos: Demos, 
         pieces.append((flat(demos.states, nd), flat(demos.obs, nd), flat(demos.action, nd),
                        flat(demos.step, nd), idx, ok, jnp.ones((n_demo,))))
     if n_pol > 0:
-        pol = collect_demos(env, lambda o, k: policy_fn(policy_params, o, k), k_roll,
-                            cfg.rollout_episodes, T, keep_states=True)
-        npol = cfg.rollout_episodes * T
+        if pol is None:
+            pol = collect_demos(env, lambda o, k: policy_fn(policy_params, o, k), k_roll,
+                                cfg.rollout_episodes, T, keep_states=True)
+        elif pol.states is None or pol.length != T:
+            raise ValueError("pol must hold snapshots (keep_states=True) of episodes of D's "
+                             "length")
+        npol = pol.num_trajectories * T
         if n_pol > npol:
-            raise ValueError(f"{n_pol} pi_hat states asked for, {cfg.rollout_episodes} episodes "
+            raise ValueError(f"{n_pol} pi_hat states asked for, {pol.num_trajectories} episodes "
                              f"have only {npol} steps: raise rollout_episodes")
         idx, ok = _choose(k_p, pol.valid.reshape(npol), n_pol)
         pieces.append((flat(pol.states, npol), flat(pol.obs, npol), flat(pol.action, npol),

@@ -226,17 +226,23 @@ def plot_trajectories(path: Path, env, demos, pairs, velocity_actions: bool = Fa
     plt.close(fig)
 
 
-def plot_irl_curve(path: Path, history: list[dict], agent_return: float) -> None:
-    """pi_hat's deterministic and stochastic returns per ML-IRL iteration vs the agent's return."""
+def plot_irl_curve(path: Path, history: list[dict], agent_return: float,
+                   pi_hat_return: float | None = None) -> None:
+    """pi_hat's stochastic return per ML-IRL iteration (and its deterministic one where the
+    iterations evaluated it), the final deterministic pi_hat return, vs the agent's return."""
     plt = _plt()
     if not history:
         return
     it = np.arange(1, len(history) + 1)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
     ax = axes[0]
-    ax.plot(it, [h["eval_return"] for h in history], label="pi_hat (deterministic)")
+    if all("eval_return" in h for h in history):
+        ax.plot(it, [h["eval_return"] for h in history], label="pi_hat (deterministic)")
     ax.plot(it, [h["pi_hat_return_stochastic"] for h in history], label="pi_hat (stochastic)",
             alpha=0.7)
+    if pi_hat_return is not None:
+        ax.plot([it[-1]], [pi_hat_return], "o", color="tab:red",
+                label="final pi_hat (deterministic)")
     ax.axhline(agent_return, color="k", ls="--", label="agent pi_A (demonstrations)")
     ax.set_xlabel("ML-IRL iteration")
     ax.set_ylabel("ground-truth return")

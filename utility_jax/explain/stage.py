@@ -24,7 +24,14 @@ import jax.numpy as jnp
 from utility_jax.agents.sac import SACNets
 from utility_jax.explain import report
 from utility_jax.explain.cost import CostConfig, CostHParams, CostParams, cost_return, make_cost
-from utility_jax.explain.demos import Demos, Policy, PolicyFn, collect_demos, flatten_pairs
+from utility_jax.explain.demos import (
+    Demos,
+    Policy,
+    PolicyFn,
+    collect_demos,
+    flatten_pairs,
+    take_trajectories,
+)
 from utility_jax.explain.irl import (
     MLIRL,
     IRLConfig,
@@ -310,22 +317,44 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
                 hist.append(rec)
                 f.write(json.dumps(rec) + "\n")
             if cfg.progress and (i + 1) % max(1, n_it // 10) == 0:
-                _log(f"ML-IRL {i + 1}/{n_it}: pi_hat return {_fmt(recs, 'eval_return')} "
-                     f"(stochastic {_fmt(recs, 'pi_hat_return_stochastic')}), "
+                _log(f"ML-IRL {i + 1}/{n_it}: stochastic pi_hat return "
+                     f"{_fmt(recs, 'pi_hat_return_stochastic')}, "
                      f"J {_fmt(recs, 'irl_objective', '.3f')}, {time.perf_counter() - t:.0f}s", True)
-    imitation = _per_seed(sm(irl.imitation_metrics, 0, 0, 0)(st, demos, k_eval), S)
     scale = sm(irl.reward_scale, 0, 0)(st, demos)
     actor = st.sac.params.actor
     times["time_irl_s"] = time.perf_counter() - t
+
+    # ---- pi_hat episodes: one program for every later use of fresh pi_hat episodes -----------
+    # E deterministic episodes (imitation: pi_hat's return), R stochastic ones with snapshots
+    # (the regression set's non-demo states), m stochastic ones (J_c of pi_hat, the budget
+    # reference): one env-step program to compile instead of three.
+    pf = irl.policy_fn()
+    pf_mode = irl.policy_fn(deterministic=True)
+    T = int(demos.obs.shape[-2])
+    E, R, M_d = cfg.irl.sac.eval_episodes, cfg.mc.rollout_episodes, cfg.num_demos
+    is_mode = jnp.arange(E + R + M_d) < E
+
+    def pi_hat_episodes(a, k):
+        def policy(o, kk):
+            return jnp.where(is_mode[:, None], pf_mode(a, o, kk), pf(a, o, kk))
+        return collect_demos(env, policy, k, E + R + M_d, T, keep_states=True)
+
+    t = time.perf_counter()
+    ph = jax.block_until_ready(sm(pi_hat_episodes, 0, 0)(actor, k_eval))
+    take = lambda lo, hi: sm(lambda e: take_trajectories(e, lo, hi), 0)(ph)
+    ph_eval, ph_mc, ph_cost = take(0, E), take(E, E + R), take(E + R, E + R + M_d)
+    imitation = _per_seed(sm(lambda s_, d, e: irl.imitation_metrics(
+        s_, d, eval_returns=e.returns()), 0, 0, 0)(st, demos, ph_eval), S)
+    times["time_pi_hat_episodes_s"] = time.perf_counter() - t
     _log(f"imitation: agent {_fmt(imitation, 'agent_return')}, pi_hat "
          f"{_fmt(imitation, 'pi_hat_return')}, log-lik {_fmt(imitation, 'log_likelihood', '.3f')}, "
          f"action error {_fmt(imitation, 'action_error', '.3f')}", cfg.progress)
 
     # ---- low level: Monte-Carlo Q, regression, misleading level ------------------------------
-    pf = irl.policy_fn()
     t = time.perf_counter()
     data = jax.block_until_ready(sm(
-        lambda p, d, k: build_regression_set(env, pf, p, d, k, cfg.mc), 0, 0, 0)(actor, demos, k_mc))
+        lambda p, d, k, e: build_regression_set(env, pf, p, d, k, cfg.mc, pol=e), 0, 0, 0, 0)(
+            actor, demos, k_mc, ph_mc))
     times["time_mc_rollouts_s"] = time.perf_counter() - t
     t = time.perf_counter()
     q_params, q_metrics = sm(lambda d, k, h: fit_q(d, k, cfg.mc, h), 0, 0, None)(data, k_q, hp.mc)
@@ -336,9 +365,8 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
 
     t = time.perf_counter()
     q_net = QNet(tuple(cfg.mc.q_hidden))
-    T = int(demos.obs.shape[-2])
 
-    def low_level(qp, a, d: Demos, k, h_mis, h_cost):
+    def low_level(qp, a, d: Demos, ph: Demos, k, h_mis, h_cost):
         m_demos = d.num_trajectories
         fl = flatten_pairs(d)
         feat = q_features(env, d.states, cfg.mc).reshape(m_demos * T, -1)
@@ -359,15 +387,13 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
             cost_bandwidth=cost.bandwidth,
             cost_return_demos=cost_return(cost, d.obs, d.action, d.step, cfg.mc.discount, d.valid))
         # J_c of the stochastic pi_hat, where the improvement starts (its budget reference):
-        # fresh episodes, as many as there are demonstrations, states not kept.
-        ph = collect_demos(env, lambda o, kk: pf(a, o, kk), jax.random.fold_in(k, 1), m_demos,
-                           keep_states=False)
+        # fresh episodes, as many as there are demonstrations.
         stats["cost_return_pi_hat"] = cost_return(cost, ph.obs, ph.action, ph.step,
                                                   cfg.mc.discount, ph.valid)
         return pairs, cost, level, stats
 
-    pairs, cost, level, low = sm(low_level, 0, 0, 0, 0, None, None)(
-        q_params, actor, demos, k_mis, hp.misleading, hp.cost)
+    pairs, cost, level, low = sm(low_level, 0, 0, 0, 0, 0, None, None)(
+        q_params, actor, demos, ph_cost, k_mis, hp.misleading, hp.cost)
     low_metrics = _per_seed(low, S)
     times["time_misleading_s"] = time.perf_counter() - t
 
@@ -434,7 +460,8 @@ def _plot_report(out: Path, env, cfg: ExplainConfig, demos: Demos, r_hat_scaled,
     report.plot_levels(out / "misleading.png", ex.level, demos.valid, ex.pairs)
     report.plot_trajectories(out / "trajectories.png", env, demos, ex.pairs,
                              velocity_actions=getattr(env, "task", "") == "point_mass")
-    report.plot_irl_curve(out / "irl_curve.png", history, metrics["agent_return"])
+    report.plot_irl_curve(out / "irl_curve.png", history, metrics["agent_return"],
+                          metrics.get("pi_hat_return"))
     if not cfg.viewer:
         return False
     try:
