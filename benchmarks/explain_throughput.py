@@ -191,9 +191,14 @@ def main(argv=None) -> dict:
     cfg = explain_preset("tiny" if args.tiny else "gpu")
     cfg = dataclasses.replace(cfg, num_demos=args.num_demos, progress=True)
     out_dir = args.out.parent / (args.out.stem + "_report")
+    from utility_jax.envs import TraceCounter
+
+    counted = TraceCounter(env)  # env-step sites the stage compiles (one per traced scan body)
     t = time.perf_counter()
-    ex = run_explanation(env, agent, cfg, out_dir, jax.random.PRNGKey(args.seed + 1))
+    ex = run_explanation(counted, agent, cfg, out_dir, jax.random.PRNGKey(args.seed + 1))
     res["explain_wall_s"] = time.perf_counter() - t
+    res["explain_env_step_sites"] = counted.step_traces
+    res["explain_env_step_site_names"] = counted.step_sites
     res["explain_parts_s"] = {k: v for k, v in ex.metrics.items() if k.startswith("time_")}
     keep = ("agent_return", "pi_hat_return", "return_gap", "log_likelihood",
             "log_likelihood_uniform", "action_error", "action_error_zero", "q_r2_heldout",
@@ -242,6 +247,7 @@ def main(argv=None) -> dict:
         ("Q_omega held-out R^2 (ceiling)", f"{res['explanation']['q_r2_heldout']:.3f} "
                                            f"({res['explanation']['q_r2_ceiling_heldout']:.3f})"),
         ("explanation stage wall s (compile incl.)", f"{res['explain_wall_s']:.1f}"),
+        ("  env-step sites compiled", f"{res['explain_env_step_sites']}"),
         *[(f"  {k[5:]}", f"{v:.1f}") for k, v in res["explain_parts_s"].items()],
         ("MC width (rollouts) x T", f"{res['mc_width']} x {args.episode_length}"),
         ("MC env steps/s", f"{res['mc_env_steps_per_s']:.3g}"),

@@ -19,6 +19,7 @@ def test_explain_benchmark_tiny_on_point_mass(tmp_path):
     res = mod.main(["--task", "point_mass", "--tiny", "--episode-length", "20", "--num-demos", "3",
                     "--fidelity-rollouts", "4", "--out", str(out)])
     saved = json.loads(out.read_text())
+    assert saved["explain_env_step_sites"] == 5
     for k in ("explain_wall_s", "mc_env_steps_per_s", "raw_wrapped_env_steps_per_s",
               "mc_over_raw_wrapped", "fidelity"):
         assert k in saved, k
