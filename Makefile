@@ -15,14 +15,11 @@ install: $(BIN)/python
 run: install
 	$(BIN)/python -m utility_jax.run --task ant
 
-# The tests are compile-bound (tiny configs): XLA's optimisation passes mostly off compile them
-# about 1.5x faster (tests/test_sac.py + test_td3.py: 305 s -> 204 s on 2 cores); results agree
-# up to float rounding, which no test depends on.
 test: install
-	JAX_PLATFORMS=cpu JAX_DISABLE_MOST_OPTIMIZATIONS=1 $(BIN)/python -m pytest -q -x -n 2 --dist loadfile --durations=15
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -x -n 2 --dist loadfile --durations=15
 
 test-fast: install
-	JAX_PLATFORMS=cpu JAX_DISABLE_MOST_OPTIMIZATIONS=1 $(BIN)/python -m pytest -q -m "not slow"
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -m "not slow"
 
 bench: install
 	$(BIN)/python benchmarks/sac_throughput.py
