@@ -496,18 +496,27 @@ class PPO:
         """Rollout -> observation statistics -> GAE -> update epochs."""
         key, k_roll, k_upd = jax.random.split(ts.key, 3)
         env_state, ro = self.rollout(ts.params, ts.obs_stats, ts.env_state, k_roll)
+        ts, metrics = self.learn(ts, env_state, ro, k_upd, hp, reward_params)
+        return ts._replace(key=key), metrics
+
+    def learn(self, ts: PPOTrainState, env_state, ro: Rollout, key: jax.Array, hp: PPOHParams,
+              reward_params: Any = None):
+        """The update of one iteration after its rollout ``ro`` (observation statistics, GAE of
+        ``reward_fn``, update epochs) and the advance of the counters; ``ts.key`` is kept.
+        Returns ``(ts, metrics)``."""
         stats = obs_stats_update(ts.obs_stats, ro.obs) if self.cfg.normalize_observations \
             else ts.obs_stats
         reward, adv, target = self.advantages(ts.params.value, stats, ro, hp, reward_params)
         n = self.cfg.steps_per_iteration
         flat = lambda x: x.reshape((n,) + x.shape[2:])
         batch = PPOBatch(flat(ro.obs), flat(ro.u), flat(ro.log_prob), flat(adv), flat(target))
-        params, opt, metrics = self.update(ts.params, ts.opt, stats, batch, k_upd, hp)
+        params, opt, metrics = self.update(ts.params, ts.opt, stats, batch, key, hp)
         metrics["train_reward"] = reward.mean()
         metrics["env_reward"] = ro.reward.mean()
         metrics["train_return"] = ro.last_return[-1].mean()
         metrics["advantage_abs"] = jnp.abs(adv).mean()
-        ts = PPOTrainState(params, opt, stats, env_state, key, ts.step + 1, ts.env_steps + n)
+        ts = ts._replace(params=params, opt=opt, obs_stats=stats, env_state=env_state,
+                         step=ts.step + 1, env_steps=ts.env_steps + n)
         return ts, metrics
 
     # ---- the SAC-core protocol ---------------------------------------------------------------

@@ -355,26 +355,33 @@ class TD3:
         return TD3TrainState(params, opt, buffer, env_state, k_run, zero,
                              jnp.asarray(self.cfg.learning_starts, jnp.int32), zero)
 
-    def train_step(self, ts: TD3TrainState, hp: TD3HParams, reward_params: Any = None):
-        """One vector env step with exploration noise, buffer insert, G TD3 updates."""
-        key, k_act, k_upd = jax.random.split(ts.key, 3)
+    def updates(self, params, opt, updates, buffer, key: jax.Array, hp: TD3HParams,
+                reward_params: Any = None, reward_fn: RewardFn | None = None,
+                after_update: Callable | None = None, extra: Any = None):
+        """``grad_updates_per_step`` TD3 updates on uniform batches of ``buffer`` with the policy
+        delay counted by ``updates`` (static groups of ``policy_delay`` updates when it divides G,
+        else the counter decides). ``reward_fn`` defaults to the agent's. ``after_update(params,
+        opt, extra, batch, key) -> (params, opt, extra, metrics)``, if given, runs after each
+        update on the same batch (the baselines' extra steps). Returns ``(params, opt, updates,
+        extra, metrics)``; ``actor_loss`` is averaged over the delayed updates only."""
         nets = self.nets
-        action = self.act(ts.params.actor, ts.env_state.obs, k_act,
-                          exploration_noise=hp.exploration_noise)
-        next_state = self._env_step(ts.env_state, action)
-        buffer = buffer_insert(ts.buffer, transition(ts.env_state, action, next_state))
+        reward_fn = self.reward_fn if reward_fn is None else reward_fn
 
         def update(carry, k, delayed_step=None):
-            params, opt, n = carry
+            params, opt, n, extra = carry
             k_s, k_u = jax.random.split(k)
             batch = buffer_sample(buffer, k_s, self.cfg.batch_size)
-            params, opt, m = td3_update(nets, params, opt, batch, k_u, hp, n, self.reward_fn,
+            params, opt, m = td3_update(nets, params, opt, batch, k_u, hp, n, reward_fn,
                                         reward_params, delayed_step)
-            return (params, opt, n + 1), m
+            if after_update is not None:
+                params, opt, extra, m2 = after_update(params, opt, extra, batch,
+                                                      jax.random.fold_in(k, 1))
+                m = {**m, **m2}
+            return (params, opt, n + 1, extra), m
 
         G, d = self.cfg.grad_updates_per_step, self.cfg.policy_delay
-        keys = jax.random.split(k_upd, G)
-        carry = (ts.params, ts.opt, ts.updates)
+        keys = jax.random.split(key, G)
+        carry = (params, opt, updates, extra)
         if G % d == 0:
             # Static schedule: every train step starts at a multiple of policy_delay updates, so
             # each group of d updates is (d - 1) critic-only updates then one delayed update.
@@ -387,12 +394,25 @@ class TD3:
                 ms.append(jax.tree_util.tree_map(lambda x: x[None], m1))
                 return carry, jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *ms)
 
-            (params, opt, updates), m = jax.lax.scan(group, carry, keys.reshape(G // d, d, -1))
+            (params, opt, updates, extra), m = jax.lax.scan(group, carry,
+                                                            keys.reshape(G // d, d, -1))
         else:
-            (params, opt, updates), m = jax.lax.scan(update, carry, keys)
+            (params, opt, updates, extra), m = jax.lax.scan(update, carry, keys)
         metrics = jax.tree_util.tree_map(jnp.mean, m)
         # Mean over the delayed updates only (the others report 0).
         metrics["actor_loss"] = m["actor_loss"].sum() / jnp.maximum(m["actor_updated"].sum(), 1.0)
+        return params, opt, updates, extra, metrics
+
+    def train_step(self, ts: TD3TrainState, hp: TD3HParams, reward_params: Any = None):
+        """One vector env step with exploration noise, buffer insert, G TD3 updates."""
+        key, k_act, k_upd = jax.random.split(ts.key, 3)
+        action = self.act(ts.params.actor, ts.env_state.obs, k_act,
+                          exploration_noise=hp.exploration_noise)
+        next_state = self._env_step(ts.env_state, action)
+        buffer = buffer_insert(ts.buffer, transition(ts.env_state, action, next_state))
+
+        params, opt, updates, _, metrics = self.updates(ts.params, ts.opt, ts.updates, buffer,
+                                                         k_upd, hp, reward_params)
         metrics["train_return"] = jnp.mean(next_state.info["last_return"])
         metrics["env_reward"] = jnp.mean(next_state.reward)
         ts = TD3TrainState(params, opt, buffer, next_state, key, ts.step + 1,

@@ -34,7 +34,6 @@ import jax.numpy as jnp
 from utility_jax.agents.common import transition
 from utility_jax.agents.ppo import (
     PPO,
-    PPOBatch,
     PPOConfig,
     PPOHParams,
     Rollout,
@@ -43,7 +42,7 @@ from utility_jax.agents.ppo import (
 )
 from utility_jax.agents.replay import ReplayBuffer, buffer_insert, buffer_sample
 from utility_jax.agents.sac import RewardFn, SACHParams, identity_reward, policy_sample, sac_update
-from utility_jax.agents.td3 import TD3, TD3Config, TD3HParams, td3_update
+from utility_jax.agents.td3 import TD3, TD3Config, TD3HParams
 from utility_jax.agents.train import SAC, SACConfig
 
 AfterUpdate = Callable[[Any, Any, Any, Any, jax.Array], tuple[Any, Any, Any, dict]]
@@ -174,40 +173,9 @@ class TD3Learner:
         counter, extra, metrics)``; ``actor_loss`` is averaged over the delayed updates only. With
         ``identity_reward`` and no hook, ``act_and_step`` + ``learn`` with the keys of
         ``TD3.train_step`` is exactly that train step (tested)."""
-        nets = self.nets
-
-        def update(carry, k, delayed_step=None):
-            params, opt, n, extra = carry
-            k_s, k_u = jax.random.split(k)  # as TD3.train_step
-            batch = buffer_sample(buffer, k_s, self.cfg.batch_size)
-            params, opt, m = td3_update(nets, params, opt, batch, k_u, hp, n, reward_fn,
-                                        reward_params, delayed_step)
-            if after_update is not None:
-                params, opt, extra, m2 = after_update(params, opt, extra, batch,
-                                                      jax.random.fold_in(k, 1))
-                m = {**m, **m2}
-            return (params, opt, n + 1, extra), m
-
-        G, d = self.cfg.grad_updates_per_step, self.cfg.policy_delay
-        keys = jax.random.split(key, G)
-        carry = (ts.params, ts.opt, ts.updates, extra)
-        if G % d == 0:
-            # As TD3.train_step: every train step starts at a multiple of policy_delay updates.
-            def group(carry, ks):
-                ms = []
-                if d > 1:
-                    carry, m0 = jax.lax.scan(lambda c, k: update(c, k, False), carry, ks[:-1])
-                    ms.append(m0)
-                carry, m1 = update(carry, ks[-1], True)
-                ms.append(jax.tree_util.tree_map(lambda x: x[None], m1))
-                return carry, jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *ms)
-
-            (params, opt, n, extra), m = jax.lax.scan(group, carry, keys.reshape(G // d, d, -1))
-            m = jax.tree_util.tree_map(lambda x: x.reshape((G,) + x.shape[2:]), m)
-        else:
-            (params, opt, n, extra), m = jax.lax.scan(update, carry, keys)
-        metrics = jax.tree_util.tree_map(jnp.mean, m)
-        metrics["actor_loss"] = m["actor_loss"].sum() / jnp.maximum(m["actor_updated"].sum(), 1.0)
+        params, opt, n, extra, metrics = self.agent.updates(
+            ts.params, ts.opt, ts.updates, buffer, key, hp, reward_params, reward_fn,
+            after_update, extra)
         return ts._replace(params=params, opt=opt, updates=n), extra, metrics
 
 
@@ -271,30 +239,18 @@ class PPOLearner:
         return env_state, ro, hc
 
     def statistics(self, ts, ro: Rollout):
-        """The observation statistics after folding in the rollout (as ``PPO.iteration``)."""
+        """The observation statistics after folding in the rollout (as ``PPO.learn``)."""
         if self.cfg.normalize_observations:
             return obs_stats_update(ts.obs_stats, ro.obs)
         return ts.obs_stats
 
     def update(self, ts, env_state, ro: Rollout, key: jax.Array, hp: PPOHParams,
                reward_params: Any = None):
-        """The agent's update on a rollout (observation statistics, GAE of ``reward_fn``,
-        ``update_epochs`` x ``num_minibatches`` clipped-surrogate steps) and the advance of the
-        counters, exactly as ``PPO.iteration`` after its rollout. Returns ``(ts, metrics)``."""
-        agent = self.agent
-        stats = self.statistics(ts, ro)
-        reward, adv, target = agent.advantages(ts.params.value, stats, ro, hp, reward_params)
-        n = self.cfg.steps_per_iteration
-        flat = lambda x: x.reshape((n,) + x.shape[2:])
-        batch = PPOBatch(flat(ro.obs), flat(ro.u), flat(ro.log_prob), flat(adv), flat(target))
-        params, opt, metrics = agent.update(ts.params, ts.opt, stats, batch, key, hp)
-        metrics["train_reward"] = reward.mean()
-        metrics["env_reward"] = ro.reward.mean()
-        metrics["train_return"] = ro.last_return[-1].mean()
-        metrics["advantage_abs"] = jnp.abs(adv).mean()
-        ts = ts._replace(params=params, opt=opt, obs_stats=stats, env_state=env_state,
-                         step=ts.step + 1, env_steps=ts.env_steps + n)
-        return ts, metrics
+        """The agent's update on a rollout (``PPO.learn``: observation statistics, GAE of
+        ``reward_fn``, ``update_epochs`` x ``num_minibatches`` clipped-surrogate steps) and the
+        advance of the counters, exactly as ``PPO.iteration`` after its rollout. Returns
+        ``(ts, metrics)``."""
+        return self.agent.learn(ts, env_state, ro, key, hp, reward_params)
 
 
 LEARNERS = {SACConfig: SACLearner, TD3Config: TD3Learner, PPOConfig: PPOLearner}
