@@ -161,6 +161,8 @@ def main(argv=None) -> dict:
     p.add_argument("--fidelity-rollouts", type=int, default=64)
     p.add_argument("--tiny", action="store_true", help="tiny sizes (CPU smoke test)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--bc-steps", type=int, default=None,
+                   help="override the preset's behaviour-cloning warm start of pi_hat (steps)")
     p.add_argument("--out", type=Path, default=Path("results/bench/explain_throughput.json"))
     args = p.parse_args(argv)
 
@@ -176,6 +178,11 @@ def main(argv=None) -> dict:
                  "jax": jax.__version__, "python": platform.python_version()}
     t_all = time.perf_counter()
 
+    def write_partial() -> None:
+        # After every part, so that a run stopped at its time limit keeps what it measured.
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(res, indent=1))
+
     # (a) the agent
     if args.agent_run is not None:
         sac, agent_actor = load_agent_run(args.agent_run, env)
@@ -186,10 +193,14 @@ def main(argv=None) -> dict:
         sac, agent_actor, info = train_agent(env, args.agent_steps, args.tiny, args.seed)
         res.update(info)
     agent = black_box(sac_policy_fn(sac.nets, deterministic=True), agent_actor)
+    write_partial()
 
     # (b) the explanation stage, compile included
     cfg = explain_preset("tiny" if args.tiny else "gpu")
     cfg = dataclasses.replace(cfg, num_demos=args.num_demos, progress=True)
+    if args.bc_steps is not None:
+        cfg = dataclasses.replace(cfg, irl=dataclasses.replace(cfg.irl, bc_steps=args.bc_steps))
+    res["bc_steps"] = cfg.irl.bc_steps
     out_dir = args.out.parent / (args.out.stem + "_report")
     from utility_jax.envs import TraceCounter
 
@@ -206,6 +217,7 @@ def main(argv=None) -> dict:
             "cost_return_demos", "irl_env_steps", "mc_env_steps")
     res["explanation"] = {k: ex.metrics[k] for k in keep if k in ex.metrics}
     res["peak_mem_after_explain"] = _peak_mem()
+    write_partial()
 
     # (c) Monte-Carlo throughput vs raw stepping at the same width
     from utility_jax.explain.demos import collect_demos
@@ -217,6 +229,7 @@ def main(argv=None) -> dict:
         jax.random.split(jax.random.PRNGKey(args.seed + 1), 7)[0])
     bench_mc(env, pf, ex.actor_params, demos_stage, cfg, res)
     res["peak_mem_after_mc"] = _peak_mem()
+    write_partial()
 
     # (d) fidelity: fresh paired Monte-Carlo returns of a' vs a at each pair of C
     pr = ex.pairs

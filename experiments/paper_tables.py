@@ -60,8 +60,12 @@ def done_methods(path: Path) -> set[str]:
 
 
 def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path, preset: str,
-             work: Path, extra: list[str]) -> dict | None:
-    """Run the pipeline for the methods of (task, setting) not yet in ``out``; append the result."""
+             work: Path, extra: list[str], name: str | None = None) -> dict | None:
+    """Run the pipeline for the methods of (task, setting) not yet in ``out``; append the result.
+
+    ``name``: a fixed run directory name under ``work``; when that directory already holds an
+    interrupted run (its ``config.json``), the run is continued with ``--resume`` instead of
+    started again, so one cell can span several device calls on the same machine."""
     from utility_jax import run
     from utility_jax.pipeline import METHOD_LABELS, check_methods
     from utility_jax.report.metrics import git_commit
@@ -72,9 +76,13 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
         print(f"[paper_tables] {path.name}: {', '.join(methods)} already recorded")
         return None
     delay, T = SETTINGS[setting]
-    name = f"{setting}_{task}_{time.strftime('%Y%m%d-%H%M%S')}"
+    name = name or f"{setting}_{task}_{time.strftime('%Y%m%d-%H%M%S')}"
     argv = ["--task", task, "--delay", str(delay), "--episode-length", str(T), "--preset", preset,
             "--seeds", str(seeds), "--out", str(work), "--name", name, "--methods", *todo, *extra]
+    if (work / name / "config.json").exists():
+        # Continue the interrupted run: its saved config fixes task, seeds, preset and budgets.
+        argv = ["--resume", str(work / name), "--methods", *todo,
+                *[a for a in extra if a.startswith("--no-")]]
     print(f"[paper_tables] python -m utility_jax.run {' '.join(argv)}", flush=True)
     t = time.perf_counter()
     run_dir = run.main(argv)
@@ -189,6 +197,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--work", type=Path, default=Path("runs/paper"),
                    help="parent of the run directories (deleted after a cell unless --keep)")
     p.add_argument("--keep", action="store_true", help="keep the run directories")
+    p.add_argument("--name", default=None,
+                   help="fixed run directory name under --work (one task): an interrupted run of "
+                        "that name is resumed instead of restarted")
     p.add_argument("--render", action="store_true", help="print the tables found under --out")
     p.add_argument("extra", nargs="*", help="more `utility_jax.run` options, after --")
     a = p.parse_args(argv)
@@ -198,7 +209,8 @@ def main(argv: list[str] | None = None) -> None:
         (a.out / "tables.md").write_text(md)
         return
     for task in a.task:
-        run_cell(task, a.setting, a.methods, a.seeds, a.out, a.preset, a.work, a.extra)
+        run_cell(task, a.setting, a.methods, a.seeds, a.out, a.preset, a.work, a.extra,
+                 name=a.name if len(a.task) == 1 else None)
         if not a.keep:
             shutil.rmtree(a.work, ignore_errors=True)
 
