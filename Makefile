@@ -16,10 +16,10 @@ run: install
 	$(BIN)/python -m utility_jax.run --task ant
 
 test: install
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -x -n 2 --dist loadfile --durations=15
+	JAX_PLATFORMS=cpu JAX_DISABLE_MOST_OPTIMIZATIONS=1 $(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
 
 test-fast: install
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -m "not slow"
+	JAX_PLATFORMS=cpu JAX_DISABLE_MOST_OPTIMIZATIONS=1 $(BIN)/python -m pytest -q -m "not slow"
 
 bench: install
 	$(BIN)/python benchmarks/sac_throughput.py

@@ -22,7 +22,10 @@ from utility_jax.explain import (
 )
 
 T = 10
-RTOL, ATOL = 1e-5, 1e-6
+# vmapped and single-seed programs reduce in a different order, so float32 results differ at
+# rounding level (1.9e-6 seen with XLA's optimisations off, JAX_DISABLE_MOST_OPTIMIZATIONS=1);
+# a real mix-up (another seed's key or data) changes values at O(1e-1) or more.
+RTOL, ATOL = 1e-4, 1e-5
 
 
 def _seed(tree, i):
