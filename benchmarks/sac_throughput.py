@@ -99,8 +99,9 @@ def bench_ours(env, cfg, results):
     del ts
 
 
-def bench_sweep(env, cfg, seeds_list, results):
-    """Time per chunk of 1..N vmapped seeds (each with its own compiled program)."""
+def bench_sweep(env, cfg, seeds_list, results, on_done=None):
+    """Time per chunk of 1..N vmapped seeds (each with its own compiled program); ``on_done(s)``
+    is called after each seed count (to save partial results)."""
     from utility_jax.agents.sac import SACHParams
     from utility_jax.agents.train import SAC, sweep_hparams
 
@@ -128,6 +129,8 @@ def bench_sweep(env, cfg, seeds_list, results):
                          "env_steps_per_s_total": s * steps * cfg.num_envs / d,
                          "peak_mem_bytes": _peak_mem()}
         del vts
+        if on_done is not None:
+            on_done(f"seed_sweep_{s}")
     for s in sweep:
         sweep[s]["time_ratio_vs_1"] = sweep[s]["chunk_s"] / sweep[str(seeds_list[0])]["chunk_s"]
     results["seed_sweep"] = sweep
@@ -249,7 +252,7 @@ def main():
         except Exception as e:  # report, don't lose the rest
             res["brax_sac"] = {"error": f"{type(e).__name__}: {e}"}
         partial("brax_sac")
-    bench_sweep(env, cfg, a.seeds, res)
+    bench_sweep(env, cfg, a.seeds, res, on_done=partial)
     partial("seed_sweep")
     res["bench_wall_s"] = time.perf_counter() - t0
 
