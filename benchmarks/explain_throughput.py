@@ -163,6 +163,8 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--bc-steps", type=int, default=None,
                    help="override the preset's behaviour-cloning warm start of pi_hat (steps)")
+    p.add_argument("--irl-iterations", type=int, default=None,
+                   help="override the preset's number of ML-IRL iterations (SAC chunks)")
     p.add_argument("--out", type=Path, default=Path("results/bench/explain_throughput.json"))
     args = p.parse_args(argv)
 
@@ -200,7 +202,13 @@ def main(argv=None) -> dict:
     cfg = dataclasses.replace(cfg, num_demos=args.num_demos, progress=True)
     if args.bc_steps is not None:
         cfg = dataclasses.replace(cfg, irl=dataclasses.replace(cfg.irl, bc_steps=args.bc_steps))
+    if args.irl_iterations is not None:
+        s = cfg.irl.sac
+        s = dataclasses.replace(s, total_env_steps=s.learning_starts
+                                + args.irl_iterations * s.steps_per_chunk * s.num_envs)
+        cfg = dataclasses.replace(cfg, irl=dataclasses.replace(cfg.irl, sac=s))
     res["bc_steps"] = cfg.irl.bc_steps
+    res["irl_iterations"] = cfg.irl.sac.num_chunks
     out_dir = args.out.parent / (args.out.stem + "_report")
     from utility_jax.envs import TraceCounter
 
