@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from trees import trees_differ as _changed
 
 from utility_jax.agents.train import SAC, SACConfig
 from utility_jax.baselines import (
@@ -42,11 +43,6 @@ def _run(method, agent_state, key=1):
                                               method_hp=METHOD_HP.get(method)))
         _RUNS[method, key] = jax.device_get(f(agent_state, jax.random.PRNGKey(key)))
     return _RUNS[method, key]
-
-
-def _changed(a, b) -> bool:
-    return any(not np.array_equal(x, y)
-               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
 
 
 @pytest.mark.parametrize("method", method_names())

@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from trees import assert_trees_equal as _assert_trees_equal
+from trees import trees_differ as _changed
 
 from utility_jax.agents.replay import Transition
 from utility_jax.agents.td3 import TD3, TD3Config, TD3HParams, make_nets, td3_init, td3_update
@@ -58,17 +60,6 @@ def _run(method, agent_state, key=1):
                                               method_hp=METHOD_HP.get(method)))
         _RUNS[method, key] = jax.device_get(f(agent_state, jax.random.PRNGKey(key)))
     return _RUNS[method, key]
-
-
-def _changed(a, b) -> bool:
-    return any(not np.array_equal(x, y)
-               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
-
-
-def _assert_trees_equal(a, b):
-    assert jax.tree.structure(a) == jax.tree.structure(b)
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 @pytest.mark.parametrize("method", ["continued", "rice", "sil", "lir"])

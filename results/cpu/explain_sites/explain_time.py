@@ -1,10 +1,18 @@
 """Wall time (compile included) and env-step sites of the explanation stage, tiny preset, on CPU."""
-import dataclasses, json, sys, tempfile, time, collections
-import jax, jax.numpy as jnp
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
 from brax.envs.base import Wrapper
+
 import utility_jax
 from utility_jax.envs import make_env
 from utility_jax.explain import explain_preset, run_explanation
+
 
 class Count(Wrapper):
     n = 0
