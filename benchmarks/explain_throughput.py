@@ -158,6 +158,9 @@ def main(argv=None) -> dict:
                    help="run directory of `python -m utility_jax.run` holding a trained agent")
     p.add_argument("--agent-steps", type=int, default=215_040,
                    help="env steps of the quick SAC agent trained when --agent-run is not given")
+    p.add_argument("--fixed-agent", action="store_true",
+                   help="explain the fixed deterministic black box a = 0.3 tanh(obs[:A]) instead of "
+                        "a trained SAC agent (times the stage without the agent's training)")
     p.add_argument("--fidelity-rollouts", type=int, default=64)
     p.add_argument("--tiny", action="store_true", help="tiny sizes (CPU smoke test)")
     p.add_argument("--seed", type=int, default=0)
@@ -186,7 +189,12 @@ def main(argv=None) -> dict:
         args.out.write_text(json.dumps(res, indent=1))
 
     # (a) the agent
-    if args.agent_run is not None:
+    if args.fixed_agent:
+        A = env.action_size
+        reps = -(-A // env.observation_size)
+        res["agent"] = "fixed: 0.3 tanh(obs[:A])"
+        agent = lambda obs, key: 0.3 * jnp.tanh(jnp.tile(obs, reps)[..., :A])
+    elif args.agent_run is not None:
         sac, agent_actor = load_agent_run(args.agent_run, env)
         res["agent"] = str(args.agent_run)
         ev = jax.jit(sac.evaluate)(agent_actor, jax.random.PRNGKey(123))
@@ -194,7 +202,8 @@ def main(argv=None) -> dict:
     else:
         sac, agent_actor, info = train_agent(env, args.agent_steps, args.tiny, args.seed)
         res.update(info)
-    agent = black_box(sac_policy_fn(sac.nets, deterministic=True), agent_actor)
+    if not args.fixed_agent:
+        agent = black_box(sac_policy_fn(sac.nets, deterministic=True), agent_actor)
     write_partial()
 
     # (b) the explanation stage, compile included

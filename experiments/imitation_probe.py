@@ -1,0 +1,107 @@
+"""How well ML-IRL's pi_hat imitates an agent, for variants of the ML-IRL budget (issue 4).
+
+Loads seed 0 of a trained agent from a ``python -m utility_jax.run`` run directory, collects m
+demonstrations with it (deterministic black box), then for each variant runs only ML-IRL (no
+Monte-Carlo stage) and records the imitation metrics of ``MLIRL.imitation_metrics``: pi_hat's
+deterministic return, the log-likelihood of D (uniform: -A log 2) and the action error (zero
+action for reference). Variants: number of ML-IRL iterations, behaviour-cloning warm start, reward
+steps per iteration. Writes JSON after every variant.
+
+    python experiments/imitation_probe.py --agent-run runs/ant-cpu-3seeds --preset cpu \\
+        --variants base it120 bc1000 bc1000_it120 --out results/cpu/imitation/ant.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+
+VARIANTS = {
+    "base": {},
+    "it120": {"iterations": 120},
+    "it200": {"iterations": 200},
+    "bc1000": {"bc_steps": 1000},
+    "bc1000_it120": {"bc_steps": 1000, "iterations": 120},
+    "rs5": {"reward_steps": 5},
+    "rs5_it120": {"reward_steps": 5, "iterations": 120},
+}
+"""name -> overrides of IRLConfig (``iterations`` = SAC chunks of ML-IRL)."""
+
+
+def irl_config(base, v: dict):
+    """``base`` (an IRLConfig) with the overrides of variant ``v``."""
+    cfg = base
+    if "iterations" in v:
+        s = cfg.sac
+        cfg = dataclasses.replace(cfg, sac=dataclasses.replace(
+            s, total_env_steps=s.learning_starts + v["iterations"] * s.steps_per_env_chunk))
+    for k in ("bc_steps", "reward_steps"):
+        if k in v:
+            cfg = dataclasses.replace(cfg, **{k: v[k]})
+    return cfg
+
+
+def main(argv=None) -> dict:
+    """Command-line entry (see the module docstring)."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--agent-run", type=Path, required=True)
+    p.add_argument("--preset", default="cpu", choices=["cpu", "gpu", "tiny"])
+    p.add_argument("--num-demos", type=int, default=10)
+    p.add_argument("--variants", nargs="+", default=["base", "it120", "bc1000", "bc1000_it120"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("results/cpu/imitation/imitation.json"))
+    a = p.parse_args(argv)
+    unknown = [v for v in a.variants if v not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown variant(s) {unknown}; choose from {', '.join(VARIANTS)}")
+
+    import sys
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from explain_throughput import load_agent_run
+
+    from utility_jax.envs import make_env
+    from utility_jax.explain import explain_preset
+    from utility_jax.explain.demos import black_box, collect_demos, sac_policy_fn
+    from utility_jax.explain.irl import IRLHParams, MLIRL
+    from utility_jax.report.metrics import git_commit
+
+    saved = json.loads((a.agent_run / "config.json").read_text())
+    env = make_env(saved["task"], delay=saved["delay"], episode_length=saved["episode_length"])
+    sac, actor = load_agent_run(a.agent_run, env)
+    agent = black_box(sac_policy_fn(sac.nets, deterministic=True), actor)
+    k_demo, k_irl, k_eval = jax.random.split(jax.random.PRNGKey(a.seed), 3)
+    demos = jax.jit(lambda k: collect_demos(env, agent, k, a.num_demos))(k_demo)
+    base = explain_preset(a.preset).irl
+    res = {"agent_run": str(a.agent_run), "task": saved["task"], "delay": saved["delay"],
+           "episode_length": saved["episode_length"], "num_demos": a.num_demos,
+           "preset": a.preset, "seed": a.seed, "commit": git_commit(),
+           "device": jax.devices()[0].device_kind, "variants": {}}
+    for name in a.variants:
+        cfg = irl_config(base, VARIANTS[name])
+        irl = MLIRL(cfg, env)
+        t = time.perf_counter()
+        st, curve = jax.jit(irl.train)(k_irl, demos, IRLHParams())
+        m = jax.jit(irl.imitation_metrics)(st, demos, k_eval)
+        m = {k: float(v) for k, v in jax.device_get(m).items()}
+        m["wall_s"] = time.perf_counter() - t
+        m["iterations"] = irl.num_iterations
+        m["irl_env_steps"] = int(cfg.sac.total_env_steps)
+        m["bc_steps"], m["reward_steps"] = cfg.bc_steps, cfg.reward_steps
+        m["objective_last"] = float(curve["irl_objective"][-1])
+        res["variants"][name] = m
+        print(f"[imitation] {name}: pi_hat {m['pi_hat_return']:.2f} (agent {m['agent_return']:.2f}),"
+              f" log-lik {m['log_likelihood']:.2f} (uniform {m['log_likelihood_uniform']:.2f}),"
+              f" action error {m['action_error']:.3f} (zero {m['action_error_zero']:.3f}),"
+              f" {m['wall_s']:.0f}s", flush=True)
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(res, indent=1))
+    return res
+
+
+if __name__ == "__main__":
+    main()
