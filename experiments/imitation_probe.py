@@ -29,8 +29,15 @@ VARIANTS = {
     "bc1000_it120": {"bc_steps": 1000, "iterations": 120},
     "rs5": {"reward_steps": 5},
     "rs5_it120": {"reward_steps": 5, "iterations": 120},
+    # Fixed temperature (alpha_lr = 0): the soft-optimal policy of ML-IRL's likelihood, instead of
+    # SAC's entropy target, which drives pi_hat towards determinism whatever r_hat says.
+    "alpha1": {"alpha": 1.0},
+    "alpha03": {"alpha": 0.3},
+    "alpha01": {"alpha": 0.1},
+    "bc1000_alpha03": {"bc_steps": 1000, "alpha": 0.3},
 }
-"""name -> overrides of IRLConfig (``iterations`` = SAC chunks of ML-IRL)."""
+"""name -> overrides of IRLConfig (``iterations`` = SAC chunks of ML-IRL; ``alpha``: a fixed SAC
+temperature, i.e. ``init_alpha = alpha`` and ``alpha_lr = 0``)."""
 
 
 def irl_config(base, v: dict):
@@ -67,7 +74,7 @@ def main(argv=None) -> dict:
     from utility_jax.envs import make_env
     from utility_jax.explain import explain_preset
     from utility_jax.explain.demos import black_box, collect_demos, sac_policy_fn
-    from utility_jax.explain.irl import IRLHParams, MLIRL
+    from utility_jax.explain.irl import MLIRL, IRLHParams
     from utility_jax.report.metrics import git_commit
 
     saved = json.loads((a.agent_run / "config.json").read_text())
@@ -85,7 +92,10 @@ def main(argv=None) -> dict:
         cfg = irl_config(base, VARIANTS[name])
         irl = MLIRL(cfg, env)
         t = time.perf_counter()
-        st, curve = jax.jit(irl.train)(k_irl, demos, IRLHParams())
+        hp = IRLHParams()
+        if "alpha" in VARIANTS[name]:
+            hp = hp._replace(sac=hp.sac._replace(init_alpha=VARIANTS[name]["alpha"], alpha_lr=0.0))
+        st, curve = jax.jit(irl.train)(k_irl, demos, hp)
         m = jax.jit(irl.imitation_metrics)(st, demos, k_eval)
         m = {k: float(v) for k, v in jax.device_get(m).items()}
         m["wall_s"] = time.perf_counter() - t
@@ -93,6 +103,7 @@ def main(argv=None) -> dict:
         m["irl_env_steps"] = int(cfg.sac.total_env_steps)
         m["bc_steps"], m["reward_steps"] = cfg.bc_steps, cfg.reward_steps
         m["objective_last"] = float(curve["irl_objective"][-1])
+        m["alpha_final"] = float(jax.numpy.exp(st.sac.params.log_alpha))
         res["variants"][name] = m
         print(f"[imitation] {name}: pi_hat {m['pi_hat_return']:.2f} (agent {m['agent_return']:.2f}),"
               f" log-lik {m['log_likelihood']:.2f} (uniform {m['log_likelihood_uniform']:.2f}),"

@@ -168,6 +168,8 @@ def test_ml_irl_iterations_compile_once_and_move_the_reward():
     for k in ("agent_return", "pi_hat_return", "log_likelihood", "action_error", "return_gap"):
         assert np.isfinite(float(im[k])), k
     np.testing.assert_allclose(float(im["log_likelihood_uniform"]), -2 * np.log(2.0), rtol=1e-6)
+    # The default temperature is ML-IRL's fixed alpha = 1 (IRLHParams.sac): it does not move.
+    np.testing.assert_allclose(float(jnp.exp(st.sac.params.log_alpha)), 1.0, rtol=1e-6)
 
 
 @pytest.mark.slow

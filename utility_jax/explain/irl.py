@@ -136,10 +136,12 @@ class IRLConfig:
 class IRLHParams(NamedTuple):
     """Sweepable scalars of ML-IRL."""
 
-    sac: SACHParams = SACHParams(init_alpha=0.1, alpha_lr=1e-3)
-    """SAC learning rates and temperature of the pi_hat learner (the temperature starts at 0.1 and
-    is learned faster than SAC's default: pi_hat has to become about as deterministic as a trained
-    agent within a short budget)."""
+    sac: SACHParams = SACHParams(init_alpha=1.0, alpha_lr=0.0)
+    """SAC learning rates and temperature of the pi_hat learner. The temperature is fixed at
+    alpha = 1 (``alpha_lr = 0``): ML-IRL's likelihood is that of the soft-optimal policy of r_hat
+    at a fixed temperature (the paper's alpha = 1; the reward's scale sets how deterministic
+    pi_hat is). A learned temperature with SAC's entropy target drove pi_hat to near-deterministic
+    saturated actions whatever r_hat said (docs/explain.md, "Temperature")."""
     reward_lr: Any = 1e-3
     """Adam learning rate of the reward network."""
     reward_weight_decay: Any = 1e-3
