@@ -55,15 +55,19 @@ def plot_dual(path: Path, records: list[dict]):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    seeds = sorted({r["seed"] for r in records})
+    budget = {r["seed"]: r["budget"] for r in records if "budget" in r}
     for key, ax in (("lambda", axes[0]), ("jc_mc", axes[1])):
         x, y = _curve(records, key)
         for i, row in enumerate(y):
-            ax.plot(x, row, alpha=0.8, label=f"seed {i}")
+            line, = ax.plot(x, row, alpha=0.8, label=f"seed {seeds[i]}")
+            if key == "jc_mc" and seeds[i] in budget:
+                # Each seed has its own budget b (from its own explanation): same colour, dashed.
+                ax.axhline(budget[seeds[i]], color=line.get_color(), ls="--", lw=1,
+                           label=f"b, seed {seeds[i]}")
         ax.set_xlabel("env steps")
         ax.set_ylabel({"lambda": "dual variable lambda", "jc_mc": "J_c (Monte-Carlo)"}[key])
         ax.grid(alpha=0.3)
-    if "budget" in records[0]:
-        axes[1].axhline(records[0]["budget"], color="k", ls="--", label="budget b")
     axes[1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
