@@ -23,6 +23,7 @@ import jax
 
 VARIANTS = {
     "base": {},
+    "learned_alpha": {"alpha_learned": True},
     "it120": {"iterations": 120},
     "it200": {"iterations": 200},
     "bc1000": {"bc_steps": 1000},
@@ -37,7 +38,9 @@ VARIANTS = {
     "bc1000_alpha03": {"bc_steps": 1000, "alpha": 0.3},
 }
 """name -> overrides of IRLConfig (``iterations`` = SAC chunks of ML-IRL; ``alpha``: a fixed SAC
-temperature, i.e. ``init_alpha = alpha`` and ``alpha_lr = 0``)."""
+temperature, i.e. ``init_alpha = alpha`` and ``alpha_lr = 0``; ``alpha_learned``: the learned
+temperature of the old default, from 0.1 with ``alpha_lr = 1e-3``). ``base`` is the default at
+the results file's ``commit``: the learned temperature before d59b5d3, alpha = 1 from it on."""
 
 
 def irl_config(base, v: dict):
@@ -61,6 +64,8 @@ def main(argv=None) -> dict:
     p.add_argument("--num-demos", type=int, default=10)
     p.add_argument("--variants", nargs="+", default=["base", "it120", "bc1000", "bc1000_it120"])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stochastic-demos", action="store_true",
+                   help="demonstrate the agent's stochastic policy (as the pipeline does)")
     p.add_argument("--out", type=Path, default=Path("results/cpu/imitation/imitation.json"))
     a = p.parse_args(argv)
     unknown = [v for v in a.variants if v not in VARIANTS]
@@ -80,19 +85,22 @@ def main(argv=None) -> dict:
     saved = json.loads((a.agent_run / "config.json").read_text())
     env = make_env(saved["task"], delay=saved["delay"], episode_length=saved["episode_length"])
     sac, actor = load_agent_run(a.agent_run, env)
-    agent = black_box(sac_policy_fn(sac.nets, deterministic=True), actor)
+    agent = black_box(sac_policy_fn(sac.nets, deterministic=not a.stochastic_demos), actor)
     k_demo, k_irl, k_eval = jax.random.split(jax.random.PRNGKey(a.seed), 3)
     demos = jax.jit(lambda k: collect_demos(env, agent, k, a.num_demos))(k_demo)
     base = explain_preset(a.preset).irl
     res = {"agent_run": str(a.agent_run), "task": saved["task"], "delay": saved["delay"],
            "episode_length": saved["episode_length"], "num_demos": a.num_demos,
            "preset": a.preset, "seed": a.seed, "commit": git_commit(),
+           "stochastic_demos": a.stochastic_demos,
            "device": jax.devices()[0].device_kind, "variants": {}}
     for name in a.variants:
         cfg = irl_config(base, VARIANTS[name])
         irl = MLIRL(cfg, env)
         t = time.perf_counter()
         hp = IRLHParams()
+        if VARIANTS[name].get("alpha_learned"):  # the pre-session-5 default, whatever it is now
+            hp = hp._replace(sac=hp.sac._replace(init_alpha=0.1, alpha_lr=1e-3))
         if "alpha" in VARIANTS[name]:
             hp = hp._replace(sac=hp.sac._replace(init_alpha=VARIANTS[name]["alpha"], alpha_lr=0.0))
         st, curve = jax.jit(irl.train)(k_irl, demos, hp)
