@@ -212,10 +212,7 @@ def main(argv=None) -> dict:
     if args.bc_steps is not None:
         cfg = dataclasses.replace(cfg, irl=dataclasses.replace(cfg.irl, bc_steps=args.bc_steps))
     if args.irl_iterations is not None:
-        s = cfg.irl.sac
-        s = dataclasses.replace(s, total_env_steps=s.learning_starts
-                                + args.irl_iterations * s.steps_per_chunk * s.num_envs)
-        cfg = dataclasses.replace(cfg, irl=dataclasses.replace(cfg.irl, sac=s))
+        cfg = dataclasses.replace(cfg, irl=cfg.irl.with_iterations(args.irl_iterations))
     res["bc_steps"] = cfg.irl.bc_steps
     res["irl_iterations"] = cfg.irl.sac.num_chunks
     out_dir = args.out.parent / (args.out.stem + "_report")

@@ -45,11 +45,7 @@ the results file's ``commit``: the learned temperature before d59b5d3, alpha = 1
 
 def irl_config(base, v: dict):
     """``base`` (an IRLConfig) with the overrides of variant ``v``."""
-    cfg = base
-    if "iterations" in v:
-        s = cfg.sac
-        cfg = dataclasses.replace(cfg, sac=dataclasses.replace(
-            s, total_env_steps=s.learning_starts + v["iterations"] * s.steps_per_env_chunk))
+    cfg = base.with_iterations(v["iterations"]) if "iterations" in v else base
     for k in ("bc_steps", "reward_steps"):
         if k in v:
             cfg = dataclasses.replace(cfg, **{k: v[k]})

@@ -117,6 +117,12 @@ class IRLConfig:
     rescale: str = "step"
     """Rescaling rule of r_hat onto r's scale: ``"step"`` or ``"return"`` (module docstring)."""
 
+    def with_iterations(self, n: int) -> "IRLConfig":
+        """This config with ``n`` ML-IRL iterations (SAC chunks after the same random warm-up)."""
+        s = self.sac
+        return dataclasses.replace(self, sac=dataclasses.replace(
+            s, total_env_steps=s.learning_starts + n * s.steps_per_env_chunk))
+
     def validate(self) -> "IRLConfig":
         """Raise ValueError for an impossible configuration."""
         self.sac.validate()
