@@ -28,6 +28,7 @@ def test_run_writes_run_directory(tmp_path):
     d = run.main(TINY + ["--out", str(tmp_path), "--name", "a", "--seeds", "2"])
     cfg = json.loads((d / "config.json").read_text())
     assert cfg["task"] == "point_mass" and cfg["seeds"] == 2 and cfg["preset"] == "tiny"
+    assert cfg["demo_policy"] == "deterministic"
     lines = (d / "agent" / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == 2 * 2  # 2 chunks x 2 seeds
     ev = json.loads((d / "agent" / "evaluation.json").read_text())
@@ -76,7 +77,8 @@ def test_help_documents_every_option(capsys):
     with pytest.raises(SystemExit):
         run.main(["--help"])
     out = capsys.readouterr().out
-    for opt in ("--task", "--seeds", "--resume", "--preset", "--delay", "--episode-length"):
+    for opt in ("--task", "--seeds", "--resume", "--preset", "--delay", "--episode-length",
+                "--demo-policy"):
         assert opt in out
     assert jax.default_backend() == "cpu"
 

@@ -100,6 +100,9 @@ def check_methods(methods, algo: str = "sac") -> tuple[str, ...]:
 BUDGET_REFERENCES = ("pi_hat", "demos")
 """Whose J_c the cost budget b is a fraction of (PipelineConfig.budget_reference)."""
 
+DEMO_POLICIES = ("deterministic", "stochastic")
+"""Which policy of the agent is demonstrated to the explanation (PipelineConfig.demo_policy)."""
+
 
 def reference_cost_return(explanation, reference: str) -> float:
     """J_c that the budget is a fraction of: the explanation's ``cost_return_pi_hat`` (J_c of
@@ -138,6 +141,10 @@ class PipelineConfig:
     """The base agent's algorithm: sac, ppo or td3."""
     method_preset: str = "cpu"
     """Preset of the baselines' own configurations (``utility_jax.baselines.method_config``)."""
+    demo_policy: str = "deterministic"
+    """Which policy of the agent the demonstrations show: ``deterministic`` (the policy whose
+    ground-truth return is reported as the agent's, tanh of the mean for SAC) or ``stochastic``
+    (its sampled actions, the behaviour it was trained with). See docs/explain.md."""
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -188,12 +195,15 @@ def continued_config(agent_cfg: Any, improve_cfg: ImproveConfig) -> Any:
 def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: int, seeds: int,
                  progress: bool, log) -> list:
     """The explanation of every seed's agent (loaded when already on disk). The agent is a black
-    box: only its stochastic policy's actions on the demonstrations are used."""
+    box: only its policy's actions (``cfg.demo_policy``) on the demonstrations are used."""
     from utility_jax.agents.algos import actor_params, policy_fn
     from utility_jax.explain import explain_preset, load_explanation, run_explanation_batched
 
+    if cfg.demo_policy not in DEMO_POLICIES:
+        raise ValueError(f"unknown demo policy {cfg.demo_policy!r}; choose one of "
+                         f"{', '.join(DEMO_POLICIES)}")
     ecfg = dataclasses.replace(explain_preset(cfg.explain_preset), progress=progress)
-    act = policy_fn(agent)
+    act = policy_fn(agent, deterministic=cfg.demo_policy == "deterministic")
     actors = jax.vmap(lambda t: actor_params(agent, t))(ts)
     outs = [run_dir / "explain" / f"seed{seed + i}" for i in range(seeds)]
     explanations: list = [None] * seeds
@@ -205,8 +215,8 @@ def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: in
             pass
     todo = [i for i in range(seeds) if explanations[i] is None]
     if todo:
-        log(f"[utility_jax] explain seed(s) {[seed + i for i in todo]} (vmapped): demonstrations, "
-            "ML-IRL, Monte-Carlo Q, misleading pairs, cost")
+        log(f"[utility_jax] explain seed(s) {[seed + i for i in todo]} (vmapped): demonstrations "
+            f"({cfg.demo_policy} agent policy), ML-IRL, Monte-Carlo Q, misleading pairs, cost")
         sel = actors if len(todo) == seeds else jax.tree_util.tree_map(
             lambda x: x[jnp.asarray(todo)], actors)
         keys = jnp.stack([jax.random.PRNGKey(20_000 + seed + i) for i in todo])
@@ -424,6 +434,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
         "baseline_env_steps": ccfg.num_chunks * ccfg.steps_per_env_chunk,
         "budgets": budgets.tolist(),
         "method_budgets": method_budgets,
+        "demo_policy": cfg.demo_policy,
         "explanation": ({k: v for k, v in ex0.metrics.items()
                          if isinstance(v, (int, float)) and not isinstance(v, bool)}
                         if ex0 is not None else {}),

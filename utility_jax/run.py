@@ -87,6 +87,9 @@ class RunArgs:
     budget_reference: Literal["pi_hat", "demos"] = "pi_hat"
     """Whose J_c the budget is a fraction of: pi_hat (the stochastic imitation policy the
     improvement starts from, on fresh episodes) or demos (the agent's demonstrations)."""
+    demo_policy: Literal["deterministic", "stochastic"] = "deterministic"
+    """Which policy of the agent is demonstrated to the explanation: deterministic (the one whose
+    return is reported as the agent's) or stochastic (its sampled actions, as in training)."""
     agent_only: bool = False
     """Run only the agent and evaluate stages."""
 
@@ -99,7 +102,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
         "preset": preset, "seeds": args.seeds, "seed": args.seed, "methods": list(args.methods),
         "agent_algo": args.agent_algo, "improve_chunks": args.improve_chunks,
         "budget_fraction": args.budget_fraction, "budget_reference": args.budget_reference,
-        "agent": dataclasses.asdict(cfg),
+        "demo_policy": args.demo_policy, "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
         "backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],
@@ -147,6 +150,8 @@ def main(argv: list[str] | None = None) -> Path:
                       "budget_reference", "improve_chunks"):
             if field in saved:
                 setattr(args, field, saved[field])
+        # Run directories from before --demo-policy demonstrated the stochastic policy.
+        args.demo_policy = saved.get("demo_policy", "stochastic")
         if "methods" not in args._explicit and "methods" in saved:
             args.methods = tuple(saved["methods"])
         args.agent_algo = saved.get("agent_algo", "sac")
@@ -256,7 +261,8 @@ def main(argv: list[str] | None = None) -> Path:
                           budget_fraction=args.budget_fraction,
                           budget_reference=args.budget_reference,
                           methods=check_methods(args.methods, args.agent_algo),
-                          agent_algo=args.agent_algo, method_preset=preset)
+                          agent_algo=args.agent_algo, method_preset=preset,
+                          demo_policy=args.demo_policy)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,
                           progress=args.progress, checkpoint_every=args.checkpoint_every,
                           mesh=mesh)

@@ -114,6 +114,8 @@ def write_report(run_dir: Path, summary: dict[str, Any], figures: list[str]) -> 
     ex = summary.get("explanation", {})
     if ex:
         lines += ["", "## Explanation", ""]
+        if summary.get("demo_policy"):
+            lines.append(f"- demonstrations: the agent's {summary['demo_policy']} policy")
         lines += [f"- {k}: {v:.4g}" if isinstance(v, float) else f"- {k}: {v}"
                   for k, v in ex.items()]
     for k in ("stage_wall_s", "wall_ratio_vs_sac_continued", "method_budgets"):
