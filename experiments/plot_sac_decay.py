@@ -55,6 +55,9 @@ def main() -> None:
         lines.append(("ours, dense, learned_alpha", c, "--"))
     if (folder / "brax_dense.json").exists():
         lines.append(("Brax 0.14.2 SAC, dense", brax_curve(folder / "brax_dense.json"), ":"))
+    if (folder / "brax_dense_normobs.json").exists():
+        lines.append(("Brax 0.14.2 SAC, dense, normalised obs",
+                      brax_curve(folder / "brax_dense_normobs.json"), "-."))
     for label, (steps, ret, ctrl), style in lines:
         ax_r.plot(steps, ret, style, label=label)
         ax_c.plot(steps, ctrl, style, label=label)
