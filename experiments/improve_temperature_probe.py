@@ -1,0 +1,100 @@
+"""Does UTILITY's return fall during the improvement stage because of its inner SAC's temperature?
+
+In the 3-seed `cpu` pipeline runs of session 6 UTILITY's deterministic return started high (pi_hat's
+warm start, 70-100) and fell over the improvement chunks, as the SAC agent's does during its own
+training (docs/RESULTS.md, session 6). The inner constrained SAC learns its temperature from 1.
+This script loads the explanations of a finished run directory and runs UTILITY's improvement
+stage again with several temperatures of the inner SAC: all seeds x variants as one vmapped
+program, same budget rule as the run (b = budget_fraction * J_c of pi_hat).
+
+    python experiments/improve_temperature_probe.py runs/ant-cpu-3s-det \\
+        --out results/cpu/improve_alpha/det.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from utility_jax.agents.sac import SACHParams
+from utility_jax.envs import make_env
+from utility_jax.explain import explain_preset, load_explanation
+from utility_jax.explain.cost import cost_fn
+from utility_jax.explain.irl import apply_reward
+from utility_jax.improve import ImproveContext, ImproveHParams, Improver
+from utility_jax.pipeline import reference_cost_return
+from utility_jax.presets import improve_preset
+
+VARIANTS: dict[str, SACHParams] = {
+    "learned_alpha_from_1": SACHParams(),  # what the pipeline uses
+    "fixed_alpha_0.2": SACHParams(init_alpha=0.2, alpha_lr=0.0),
+    "fixed_alpha_0.05": SACHParams(init_alpha=0.05, alpha_lr=0.0),
+}
+
+
+def main() -> None:
+    """Load the run's explanations, run every seed x variant and write the JSON."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--out", type=Path, required=True)
+    a = p.parse_args()
+
+    saved = json.loads((a.run_dir / "config.json").read_text())
+    names = a.variants.split(",")
+    env = make_env(saved["task"], delay=saved["delay"], episode_length=saved["episode_length"])
+    ecfg = explain_preset(saved["preset"])
+    seeds = [saved.get("seed", 0) + i for i in range(saved["seeds"])]
+    exs = [load_explanation(a.run_dir / "explain" / f"seed{s}", env, ecfg) for s in seeds]
+    cfg = improve_preset(saved["preset"])
+    net = exs[0].reward_net
+
+    def r_hat_apply(p_, obs, action):
+        params, scale = p_
+        return scale.scale * apply_reward(net, params, obs, action) + scale.shift
+
+    improver = Improver(cfg, env, r_hat_apply, cost_fn)
+    frac = saved.get("budget_fraction", 0.5)
+    ref = saved.get("budget_reference", "pi_hat")
+    budgets = [frac * reference_cost_return(e, ref) for e in exs]
+
+    # Batch = variants x seeds (variant-major).
+    n_v, n_s = len(names), len(exs)
+    stack = lambda trees: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
+    ctx = stack([ImproveContext(e.actor_params, (e.reward_params, e.reward_scale), e.cost_params)
+                 for _ in names for e in exs])
+    hp = stack([ImproveHParams(sac=VARIANTS[v], budget=budgets[j])
+                for v in names for j in range(n_s)])
+    hp = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), hp)
+    keys = jnp.stack([jax.random.PRNGKey(30_000 + s) for _ in names for s in seeds])
+    t0 = time.time()
+    _, m = jax.jit(jax.vmap(improver.train))(keys, hp, ctx)
+    ret = np.asarray(m["eval_return"]).reshape(n_v, n_s, -1)
+    wall = time.time() - t0
+    res = {"run_dir": str(a.run_dir), "seeds": seeds, "budgets": budgets, "variants": {},
+           "pi_hat_return": [e.metrics.get("pi_hat_return") for e in exs],
+           "device": jax.devices()[0].device_kind, "jax": jax.__version__, "wall_s": wall}
+    for i, v in enumerate(names):
+        res["variants"][v] = {"eval_return_per_chunk": ret[i].tolist(),
+                              "final": ret[i, :, -1].tolist(),
+                              "final_mean": float(ret[i, :, -1].mean()),
+                              "final_std": float(ret[i, :, -1].std())}
+        for k in ("alpha", "entropy", "lambda"):
+            if k in m:
+                res["variants"][v][k + "_final"] = np.asarray(m[k]).reshape(n_v, n_s, -1)[
+                    i, :, -1].tolist()
+        print(f"{v:22s} final {ret[i, :, -1].mean():6.1f} ± {ret[i, :, -1].std():5.1f}  per chunk "
+              f"(seed mean) {np.round(ret[i].mean(0), 1).tolist()}", flush=True)
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(res, indent=1))
+    print(f"wrote {a.out} ({wall:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
