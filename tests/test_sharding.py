@@ -187,8 +187,10 @@ def test_four_devices_are_forced(result):
 def test_sharded_train_equals_unsharded_per_seed(result, n):
     r = result[f"train_{n}"]
     assert r["ints_exact"], "keys / counters / buffer positions differ"
+    # Relative, not absolute: one float32 ulp of a value in [8, 16) is already 1.9e-6, and
+    # per-device reductions may round differently (seen on another CPU model); a mix-up of
+    # seeds changes the state at 1e-1 or more.
     assert r["close"], f"float state differs beyond rtol 1e-5: max |diff| {r['max_abs_diff']}"
-    assert r["max_abs_diff"] < 1e-6
     for got, ref in zip(r["eval_return"], result["ref_eval_return"], strict=True):
         assert got == pytest.approx(ref, rel=1e-5, abs=1e-5)
 
