@@ -234,7 +234,9 @@ def main(argv: list[str] | None = None) -> Path:
     (run_dir / "agent" / "evaluation.json").write_text(json.dumps(to_jsonable(evaluation),
                                                                   indent=1))
     print(f"[utility_jax] agent ground-truth return: {evaluation['mean']:.1f} ± "
-          f"{evaluation['std']:.1f} over {args.seeds} seed(s) ({t_agent:.0f} s)")
+          f"{evaluation['std']:.1f} over {args.seeds} seed(s) ({t_agent:.0f} s; evaluate stage, "
+          f"{cfg.eval_episodes} fresh episodes per seed; the final table uses the last chunk's "
+          "evaluation, as for every method)")
 
     if args.agent_only:
         summary = ["# utility_jax run", "", f"- task: {args.task} (delay {args.delay}, "
