@@ -14,6 +14,7 @@ program, same budget rule as the run (b = budget_fraction * J_c of pi_hat).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -43,6 +44,9 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("run_dir", type=Path)
     p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--improve-variant", default="utility",
+                   help="ImproveConfig.variant: utility, shaping_only, constraint_only, "
+                        "shaping_no_diff (constraint_only keeps r_theta = r)")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args()
 
@@ -52,7 +56,7 @@ def main() -> None:
     ecfg = explain_preset(saved["preset"])
     seeds = [saved.get("seed", 0) + i for i in range(saved["seeds"])]
     exs = [load_explanation(a.run_dir / "explain" / f"seed{s}", env, ecfg) for s in seeds]
-    cfg = improve_preset(saved["preset"])
+    cfg = dataclasses.replace(improve_preset(saved["preset"]), variant=a.improve_variant)
     net = exs[0].reward_net
 
     def r_hat_apply(p_, obs, action):
@@ -77,7 +81,8 @@ def main() -> None:
     _, m = jax.jit(jax.vmap(improver.train))(keys, hp, ctx)
     ret = np.asarray(m["eval_return"]).reshape(n_v, n_s, -1)
     wall = time.time() - t0
-    res = {"run_dir": str(a.run_dir), "seeds": seeds, "budgets": budgets, "variants": {},
+    res = {"run_dir": str(a.run_dir), "improve_variant": a.improve_variant, "seeds": seeds,
+           "budgets": budgets, "variants": {},
            "pi_hat_return": [e.metrics.get("pi_hat_return") for e in exs],
            "device": jax.devices()[0].device_kind, "jax": jax.__version__, "wall_s": wall}
     for i, v in enumerate(names):
