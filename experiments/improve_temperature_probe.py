@@ -1,4 +1,5 @@
-"""Does UTILITY's return fall during the improvement stage because of its inner SAC's temperature?
+"""Does UTILITY's return fall during the improvement stage because of its inner SAC's temperature
+(or its outer step size)?
 
 In the 3-seed `cpu` pipeline runs of session 6 UTILITY's deterministic return started high (pi_hat's
 warm start, 70-100) and fell over the improvement chunks, as the SAC agent's does during its own
@@ -27,15 +28,19 @@ from utility_jax.agents.sac import SACHParams
 from utility_jax.envs import make_env
 from utility_jax.explain import explain_preset, load_explanation
 from utility_jax.explain.cost import cost_fn
-from utility_jax.explain.irl import apply_reward
+from utility_jax.explain.irl import scaled_reward_fn
 from utility_jax.improve import ImproveContext, ImproveHParams, Improver
 from utility_jax.pipeline import reference_cost_return
 from utility_jax.presets import improve_preset
 
-VARIANTS: dict[str, SACHParams] = {
-    "learned_alpha_from_1": SACHParams(),  # what the pipeline uses
-    "fixed_alpha_0.2": SACHParams(init_alpha=0.2, alpha_lr=0.0),
-    "fixed_alpha_0.05": SACHParams(init_alpha=0.05, alpha_lr=0.0),
+VARIANTS: dict[str, dict] = {
+    # name -> ImproveHParams fields (``sac`` is the inner SAC's SACHParams)
+    "learned_alpha_from_1": {"sac": SACHParams()},  # what the pipeline uses
+    "fixed_alpha_0.2": {"sac": SACHParams(init_alpha=0.2, alpha_lr=0.0)},
+    "fixed_alpha_0.05": {"sac": SACHParams(init_alpha=0.05, alpha_lr=0.0)},
+    # Smaller outer (theta) steps, inner temperature as the pipeline's.
+    "theta_lr_1e-4": {"sac": SACHParams(), "theta_lr": 1e-4},
+    "theta_lr_1e-5": {"sac": SACHParams(), "theta_lr": 1e-5},
 }
 
 
@@ -57,13 +62,7 @@ def main() -> None:
     seeds = [saved.get("seed", 0) + i for i in range(saved["seeds"])]
     exs = [load_explanation(a.run_dir / "explain" / f"seed{s}", env, ecfg) for s in seeds]
     cfg = dataclasses.replace(improve_preset(saved["preset"]), variant=a.improve_variant)
-    net = exs[0].reward_net
-
-    def r_hat_apply(p_, obs, action):
-        params, scale = p_
-        return scale.scale * apply_reward(net, params, obs, action) + scale.shift
-
-    improver = Improver(cfg, env, r_hat_apply, cost_fn)
+    improver = Improver(cfg, env, scaled_reward_fn(exs[0].reward_net), cost_fn)
     frac = saved.get("budget_fraction", 0.5)
     ref = saved.get("budget_reference", "pi_hat")
     budgets = [frac * reference_cost_return(e, ref) for e in exs]
@@ -73,7 +72,7 @@ def main() -> None:
     stack = lambda trees: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
     ctx = stack([ImproveContext(e.actor_params, (e.reward_params, e.reward_scale), e.cost_params)
                  for _ in names for e in exs])
-    hp = stack([ImproveHParams(sac=VARIANTS[v], budget=budgets[j])
+    hp = stack([ImproveHParams(budget=budgets[j], **VARIANTS[v])
                 for v in names for j in range(n_s)])
     hp = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), hp)
     keys = jnp.stack([jax.random.PRNGKey(30_000 + s) for _ in names for s in seeds])
@@ -90,7 +89,7 @@ def main() -> None:
                               "final": ret[i, :, -1].tolist(),
                               "final_mean": float(ret[i, :, -1].mean()),
                               "final_std": float(ret[i, :, -1].std())}
-        for k in ("alpha", "entropy", "lambda"):
+        for k in ("alpha", "entropy", "lambda", "shaping_minus_r"):
             if k in m:
                 res["variants"][v][k + "_final"] = np.asarray(m[k]).reshape(n_v, n_s, -1)[
                     i, :, -1].tolist()

@@ -38,19 +38,13 @@ def improve_agent(env, explanation, *, preset: str = "cpu", variant: str = "util
     ``demos``, see ``utility_jax.pipeline.reference_cost_return``). `config` (ImproveConfig) /
     `hparams` (ImproveHParams) override the preset."""
     from utility_jax.explain.cost import cost_fn
-    from utility_jax.explain.irl import apply_reward
+    from utility_jax.explain.irl import scaled_reward_fn
     from utility_jax.improve import ImproveContext, ImproveHParams, Improver
     from utility_jax.presets import improve_preset
 
     cfg = config or dataclasses.replace(improve_preset(preset), variant=variant)
     cfg.validate()
-    net = explanation.reward_net
-
-    def r_hat_apply(p, obs, action):
-        params, scale = p
-        return scale.scale * apply_reward(net, params, obs, action) + scale.shift
-
-    improver = Improver(cfg, env, r_hat_apply, cost_fn)
+    improver = Improver(cfg, env, scaled_reward_fn(explanation.reward_net), cost_fn)
     from utility_jax.pipeline import reference_cost_return
 
     hp = hparams or ImproveHParams(

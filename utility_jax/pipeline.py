@@ -297,7 +297,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
     devices. Returns {"summary": ..., "figures": [...]} for report.md / report.json.
     """
     from utility_jax.explain.cost import cost_fn
-    from utility_jax.explain.irl import apply_reward
+    from utility_jax.explain.irl import scaled_reward_fn
 
     run_dir = Path(run_dir)
     methods = check_methods(cfg.methods, cfg.agent_algo)
@@ -319,9 +319,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
 
     ex0 = explanations[0] if explanations else None
 
-    def r_hat_apply(p, obs, action):
-        params, scale = p
-        return scale.scale * apply_reward(ex0.reward_net, params, obs, action) + scale.shift
+    r_hat_apply = scaled_reward_fn(ex0.reward_net) if ex0 is not None else None
 
     ccfg = continued_config(cfg.agent, cfg.improve)
     records: dict[str, list[dict]] = {}

@@ -44,6 +44,7 @@ from utility_jax.explain.irl import (
     fit_reward_scale,
     reward_objective,
     scaled_reward,
+    scaled_reward_fn,
 )
 from utility_jax.explain.mc_q import (
     MCQConfig,
@@ -131,5 +132,6 @@ __all__ = [
     "sac_policy_fn",
     "save_explanation",
     "scaled_reward",
+    "scaled_reward_fn",
     "top_k_pairs",
 ]

@@ -39,7 +39,7 @@ scale is always positive (the ordering of r_hat is kept).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import flax.linen as nn
 import jax
@@ -237,6 +237,13 @@ def fit_reward_scale(r_hat: jax.Array, dense_reward: jax.Array, valid: jax.Array
 def scaled_reward(net: RewardNet, reward_params: RewardParams, scale: RewardScale, obs, action):
     """The rescaled r_hat(s, a) on r's scale (what r - r_hat is formed with)."""
     return scale.scale * apply_reward(net, reward_params, obs, action) + scale.shift
+
+
+def scaled_reward_fn(net: RewardNet) -> Callable[[Any, jax.Array, jax.Array], jax.Array]:
+    """``f((reward_params, reward_scale), obs, action)`` = :func:`scaled_reward`: the
+    ``r_hat_apply`` of the improvement stage, whose parameters travel as one pytree (the
+    explanation's ``(reward_params, reward_scale)``, in ``ImproveContext.r_hat``)."""
+    return lambda p, obs, action: scaled_reward(net, p[0], p[1], obs, action)
 
 
 @dataclasses.dataclass(frozen=True)
