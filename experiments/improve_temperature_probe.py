@@ -30,7 +30,7 @@ from utility_jax.explain import explain_preset, load_explanation
 from utility_jax.explain.cost import cost_fn
 from utility_jax.explain.irl import scaled_reward_fn
 from utility_jax.improve import ImproveContext, ImproveHParams, Improver
-from utility_jax.pipeline import reference_cost_return
+from utility_jax.pipeline import _stack, reference_cost_return
 from utility_jax.presets import improve_preset
 
 VARIANTS: dict[str, dict] = {
@@ -69,10 +69,8 @@ def main() -> None:
 
     # Batch = variants x seeds (variant-major).
     n_v, n_s = len(names), len(exs)
-    stack = lambda trees: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
-    ctx = stack([ImproveContext(e.actor_params, (e.reward_params, e.reward_scale), e.cost_params)
-                 for _ in names for e in exs])
-    hp = stack([ImproveHParams(budget=budgets[j], **VARIANTS[v])
+    ctx = _stack([ImproveContext.from_explanation(e) for _ in names for e in exs])
+    hp = _stack([ImproveHParams(budget=budgets[j], **VARIANTS[v])
                 for v in names for j in range(n_s)])
     hp = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), hp)
     keys = jnp.stack([jax.random.PRNGKey(30_000 + s) for _ in names for s in seeds])

@@ -49,9 +49,7 @@ def improve_agent(env, explanation, *, preset: str = "cpu", variant: str = "util
 
     hp = hparams or ImproveHParams(
         budget=budget_fraction * reference_cost_return(explanation, budget_reference))
-    ctx = ImproveContext(explanation.actor_params,
-                         (explanation.reward_params, explanation.reward_scale),
-                         explanation.cost_params)
+    ctx = ImproveContext.from_explanation(explanation)
     state, metrics = jax.jit(improver.train)(jax.random.PRNGKey(seed), hp, ctx)
     return state, jax.tree_util.tree_map(jnp.asarray, metrics)
 

@@ -261,7 +261,7 @@ def _rice_constraint_context(env, cfg: PipelineConfig, run_dir: Path, ts, agent:
         cost, jc = jax.block_until_ready(fn(ts.params.actor, keys, pi_hats))
         save_checkpoint(d, 0, (cost, jc), {"seeds": seeds, "seed": seed,
                                            "budget_reference": cfg.budget_reference}, keep=1)
-    ctx = _stack([ImproveContext(e.actor_params, (e.reward_params, e.reward_scale), _index(cost, i))
+    ctx = _stack([ImproveContext.from_explanation(e, _index(cost, i))
                   for i, e in enumerate(explanations)])
     return ctx, cfg.budget_fraction * np.asarray(jax.device_get(jc))
 
@@ -337,8 +337,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
                 ctx, b = _rice_constraint_context(env, cfg, run_dir, ts, agent, explanations,
                                                   seed=seed, seeds=seeds, log=log)
             else:
-                ctx = _stack([ImproveContext(e.actor_params, (e.reward_params, e.reward_scale),
-                                             e.cost_params) for e in explanations])
+                ctx = _stack([ImproveContext.from_explanation(e) for e in explanations])
                 b = budgets
             hps = jax.tree_util.tree_map(
                 lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (seeds,)),
@@ -393,8 +392,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
             from utility_jax.explain.demos import collect_demos
 
             imp0 = improvers[m0]
-            ctx0 = _stack([ImproveContext(e.actor_params, (e.reward_params, e.reward_scale),
-                                          e.cost_params) for e in explanations])
+            ctx0 = _stack([ImproveContext.from_explanation(e) for e in explanations])
             hps0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32),
                                                                      (seeds,)), ImproveHParams())
             from utility_jax.sharding import placed_like

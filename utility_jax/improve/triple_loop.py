@@ -176,6 +176,14 @@ class ImproveContext(NamedTuple):
     cost: Any
     """Parameters of the cost, passed to ``cost_apply``."""
 
+    @classmethod
+    def from_explanation(cls, explanation, cost: Any = None) -> "ImproveContext":
+        """The context of an ``Explanation``: its pi_hat, its rescaled r_hat (the parameters of
+        ``explain.scaled_reward_fn``) and its cost, or ``cost`` instead (RICE+constraint)."""
+        return cls(explanation.actor_params,
+                   (explanation.reward_params, explanation.reward_scale),
+                   explanation.cost_params if cost is None else cost)
+
 
 class OnPolicyTrace(NamedTuple):
     """Per-env running quantities of the current episode."""
