@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from utility_jax import tabular as T
@@ -217,3 +218,29 @@ def test_bad_improvement_budgets_raise():
                       ).validate()
     with pytest.raises(ValueError, match="variant"):
         ImproveConfig(sac=SCFG, variant="magic").validate()
+
+
+def test_hypergradient_sample_is_the_gradient_the_iteration_ascends():
+    imp, st0, _, _ = _run("utility", budget=0.1)
+    hp = ImproveHParams(budget=0.1, dual_lr=1.0)
+    g = jax.jit(imp.hypergradient_sample)(st0, hp, CTX)
+    st1, m = jax.jit(imp.iteration)(st0, hp, CTX)
+    np.testing.assert_allclose(float(optax.global_norm(g)), float(m["theta_grad_norm"]), rtol=1e-5)
+    _, _, g_it = jax.jit(imp.iteration_with_gradient)(st0, hp, CTX)
+    for x, y in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g_it), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-8)
+    assert float(m["theta_grad_norm"]) > 0
+    # Adam's first step from g moves every parameter by about -lr * sign(-g) = lr * sign(g).
+    lr = float(hp.theta_lr)
+    for x0, x1, gx in zip(jax.tree_util.tree_leaves(st0.theta), jax.tree_util.tree_leaves(st1.theta),
+                          jax.tree_util.tree_leaves(g), strict=True):
+        big = np.abs(np.asarray(gx)) > 1e-6
+        np.testing.assert_allclose((np.asarray(x1) - np.asarray(x0))[big],
+                                   lr * np.sign(np.asarray(gx))[big], rtol=1e-2, atol=1e-7)
+    # A different key gives a different estimate (the estimator is stochastic) ...
+    g2 = jax.jit(imp.hypergradient_sample)(st0._replace(key=jax.random.PRNGKey(7)), hp, CTX)
+    assert not np.allclose(optax.global_norm(g), optax.global_norm(g2))
+    # ... and constraint only has no hypergradient at all.
+    imp_c, st0_c, _, _ = _run("constraint_only", budget=0.1)
+    g_c = jax.jit(imp_c.hypergradient_sample)(st0_c, hp, CTX)
+    assert float(optax.global_norm(g_c)) == 0.0

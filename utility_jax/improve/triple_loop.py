@@ -439,8 +439,12 @@ class Improver:
         v = eval_value(self.eval_net, st.q_c.params, st.trace.start_obs, samples)
         return jnp.maximum(jnp.mean(v), 0.0)  # costs are >= 0, so is J_c
 
-    def iteration(self, st: ImproveState, hp: ImproveHParams, ctx: ImproveContext):
-        """One outer iteration (module docstring)."""
+    def _middle(self, st: ImproveState, hp: ImproveHParams, ctx: ImproveContext):
+        """The middle loop (lines 4-11): n_mid x (env step, inner updates, dual step).
+
+        Returns the state, the on-policy steps of the surrogate (n_mid x num_envs), the lambdas
+        used (lambda_0 .. lambda_{n_mid-1}), lambda after the last dual step, the inner SAC's
+        metrics and the J_c estimates."""
         key, *ks = jax.random.split(st.key, 3 * self.cfg.n_mid + 2)
         st = st._replace(key=key)
         lam = st.lam
@@ -457,19 +461,42 @@ class Improver:
                     else jnp.where(st.jc_mc_weight > 0, st.jc_mc, hp.budget)
                 lam = dual_step(lam, jc, hp.budget, dual_step_size(hp.dual_lr, n_bar, hp.dual_eta))
                 jcs.append(jc)
-        lam_last = lam
-        lam_hat = jnp.mean(jnp.stack(lams))
         batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *steps)
+        return st, batch, lams, lam, sac_m, jcs
 
-        # Outer step (line 12): kappa only while the constraint is active (lambda > 0).
+    def _outer_gradient(self, st: ImproveState, hp: ImproveHParams, batch: SurrogateBatch,
+                        lam_last):
+        """Line 12's g_theta from this iteration's on-policy steps; kappa only while the
+        constraint is active (lambda > 0). Returns (g, kappa, kappa_num EMA, kappa_den EMA)."""
         num, den = kappa_terms(batch)
         rate = hp.kappa_ema
         k_num = (1 - rate) * st.kappa_num + rate * num
         k_den = (1 - rate) * st.kappa_den + rate * den
         kappa = kappa_from_terms(k_num, k_den, lam_last) if self.cfg.constrained else jnp.zeros(())
         alpha = jnp.exp(st.sac.log_alpha)
+        g = surrogate_hypergradient(self.shaped_reward, st.theta, batch, kappa, alpha) \
+            if self.cfg.shaped else jax.tree_util.tree_map(jnp.zeros_like, st.theta)
+        return g, kappa, k_num, k_den
+
+    def hypergradient_sample(self, st: ImproveState, hp: ImproveHParams, ctx: ImproveContext):
+        """The g_theta that `iteration` would ascend from state `st` (its key included).
+
+        For measuring the estimator (e.g. its signal-to-noise ratio over many keys at one state,
+        experiments/hypergradient_snr.py); the training path is `iteration`."""
+        st, batch, _, lam_last, _, _ = self._middle(st, hp, ctx)
+        return self._outer_gradient(st, hp, batch, lam_last)[0]
+
+    def iteration(self, st: ImproveState, hp: ImproveHParams, ctx: ImproveContext):
+        """One outer iteration (module docstring)."""
+        st, metrics, _ = self.iteration_with_gradient(st, hp, ctx)
+        return st, metrics
+
+    def iteration_with_gradient(self, st: ImproveState, hp: ImproveHParams, ctx: ImproveContext):
+        """`iteration`, also returning the g_theta it ascended (zeros when theta is not learned)."""
+        st, batch, lams, lam_last, sac_m, jcs = self._middle(st, hp, ctx)
+        lam_hat = jnp.mean(jnp.stack(lams))
+        g, kappa, k_num, k_den = self._outer_gradient(st, hp, batch, lam_last)
         if self.cfg.shaped:
-            g = surrogate_hypergradient(self.shaped_reward, st.theta, batch, kappa, alpha)
             upd, theta_opt = injected_adam(hp.theta_lr).update(jax.tree_util.tree_map(jnp.negative, g),
                                                       st.theta_opt, st.theta)
             theta = optax.apply_updates(st.theta, upd)
@@ -486,7 +513,7 @@ class Improver:
             "cost_rate": jnp.mean(batch.cost), "shaping_minus_r": jnp.mean(shaped - batch.r),
             "train_return": jnp.mean(st.env_state.info["last_return"]),
         })
-        return st, metrics
+        return st, metrics, g
 
     def chunk(self, st: ImproveState, hp: ImproveHParams, ctx: ImproveContext):
         """steps_per_chunk iterations (lax.scan), then the deterministic ground-truth evaluation."""

@@ -1,0 +1,44 @@
+"""experiments/hypergradient_snr.py: the SNR statistics recover a known signal and noise."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("hypergradient_snr",
+                                                  ROOT / "experiments" / "hypergradient_snr.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_snr_stats_recover_known_signal_and_noise():
+    snr = _load()
+    rng = np.random.default_rng(0)
+    n, d = 4000, 50
+    mu = np.zeros(d)
+    mu[0] = 2.0                                   # ||E g||^2 = 4
+    g = mu + rng.normal(0.0, 1.0, (n, d))         # total noise variance = d = 50
+    s = snr.snr_stats(g)
+    np.testing.assert_allclose(s["noise_sq"], 50.0, rtol=0.03)
+    np.testing.assert_allclose(s["signal_sq"], 4.0, rtol=0.1)
+    np.testing.assert_allclose(s["snr_single"], 4.0 / 50.0, rtol=0.1)
+    np.testing.assert_allclose(s["estimates_for_snr_1"], 12.5, rtol=0.1)
+    # Pure noise: the signal estimate is ~0 and independent estimates are ~orthogonal.
+    z = snr.snr_stats(rng.normal(0.0, 1.0, (n, d)))
+    assert abs(z["signal_sq"]) < 0.1 and abs(z["mean_pairwise_cosine"]) < 0.01
+    # Noise-free: every estimate points the same way.
+    same = snr.snr_stats(np.tile(mu, (5, 1)))
+    assert same["mean_pairwise_cosine"] > 0.999 and same["snr_single"] == float("inf")
+
+
+def test_flat_concatenates_batched_leaves():
+    snr = _load()
+    tree = {"a": np.ones((3, 2, 2)), "b": np.zeros((3, 5))}
+    assert snr.flat(tree).shape == (3, 9)
