@@ -52,6 +52,11 @@ def main() -> None:
     p.add_argument("--improve-variant", default="utility",
                    help="ImproveConfig.variant: utility, shaping_only, constraint_only, "
                         "shaping_no_diff (constraint_only keeps r_theta = r)")
+    p.add_argument("--keys", type=int, default=1,
+                   help="improvement keys per seed (PRNGKey(30000 + 1000 i + seed), i < keys): "
+                        "every variant gets the same keys, so variants are compared paired")
+    p.add_argument("--seed-indices", default=None,
+                   help="comma-separated seeds of the run to use (0-based; default: all)")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args()
 
@@ -59,8 +64,14 @@ def main() -> None:
     names = a.variants.split(",")
     env = make_env(saved["task"], delay=saved["delay"], episode_length=saved["episode_length"])
     ecfg = explain_preset(saved["preset"])
-    seeds = [saved.get("seed", 0) + i for i in range(saved["seeds"])]
-    exs = [load_explanation(a.run_dir / "explain" / f"seed{s}", env, ecfg) for s in seeds]
+    idx = range(saved["seeds"]) if a.seed_indices is None else \
+        [int(i) for i in a.seed_indices.split(",")]
+    run_seeds = [saved.get("seed", 0) + i for i in idx]
+    loaded = {s: load_explanation(a.run_dir / "explain" / f"seed{s}", env, ecfg) for s in run_seeds}
+    # One "seed" of the batch = (explanation seed, key index); key index 0 is the old behaviour.
+    pairs = [(s, i) for i in range(a.keys) for s in run_seeds]
+    seeds = [s for s, _ in pairs]
+    exs = [loaded[s] for s in seeds]
     cfg = dataclasses.replace(improve_preset(saved["preset"]), variant=a.improve_variant)
     improver = Improver(cfg, env, scaled_reward_fn(exs[0].reward_net), cost_fn)
     frac = saved.get("budget_fraction", 0.5)
@@ -73,12 +84,13 @@ def main() -> None:
     hp = _stack([ImproveHParams(budget=budgets[j], **VARIANTS[v])
                 for v in names for j in range(n_s)])
     hp = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), hp)
-    keys = jnp.stack([jax.random.PRNGKey(30_000 + s) for _ in names for s in seeds])
+    keys = jnp.stack([jax.random.PRNGKey(30_000 + 1000 * i + s) for _ in names for s, i in pairs])
     t0 = time.time()
     _, m = jax.jit(jax.vmap(improver.train))(keys, hp, ctx)
     ret = np.asarray(m["eval_return"]).reshape(n_v, n_s, -1)
     wall = time.time() - t0
     res = {"run_dir": str(a.run_dir), "improve_variant": a.improve_variant, "seeds": seeds,
+           "key_index": [i for _, i in pairs],
            "budgets": budgets, "variants": {},
            "pi_hat_return": [e.metrics.get("pi_hat_return") for e in exs],
            "device": jax.devices()[0].device_kind, "jax": jax.__version__, "wall_s": wall}
@@ -91,6 +103,12 @@ def main() -> None:
             if k in m:
                 res["variants"][v][k + "_final"] = np.asarray(m[k]).reshape(n_v, n_s, -1)[
                     i, :, -1].tolist()
+        if i > 0:  # paired difference with the first variant (same explanation and key)
+            d = ret[i, :, -1] - ret[0, :, -1]
+            res["variants"][v]["minus_first_mean"] = float(d.mean())
+            res["variants"][v]["minus_first_se"] = float(d.std(ddof=1) / np.sqrt(len(d))) \
+                if len(d) > 1 else None
+            res["variants"][v]["wins_over_first"] = int((d > 0).sum())
         print(f"{v:22s} final {ret[i, :, -1].mean():6.1f} ± {ret[i, :, -1].std():5.1f}  per chunk "
               f"(seed mean) {np.round(ret[i].mean(0), 1).tolist()}", flush=True)
     a.out.parent.mkdir(parents=True, exist_ok=True)

@@ -220,13 +220,20 @@ def test_bad_improvement_budgets_raise():
         ImproveConfig(sac=SCFG, variant="magic").validate()
 
 
+def _init_only(variant, hp):
+    global CTX
+    CTX = CTX or _ctx()
+    imp = Improver(ImproveConfig(sac=SCFG, variant=variant, eval_critic_hidden=(16, 16)),
+                   ENV, _rhat, _cost_left_half)
+    return imp, jax.jit(imp.init)(jax.random.PRNGKey(1), hp, CTX)
+
+
 def test_hypergradient_sample_is_the_gradient_the_iteration_ascends():
-    imp, st0, _, _ = _run("utility", budget=0.1)
     hp = ImproveHParams(budget=0.1, dual_lr=1.0)
+    imp, st0 = _init_only("utility", hp)
     g = jax.jit(imp.hypergradient_sample)(st0, hp, CTX)
-    st1, m = jax.jit(imp.iteration)(st0, hp, CTX)
+    st1, m, g_it = jax.jit(imp.iteration_with_gradient)(st0, hp, CTX)
     np.testing.assert_allclose(float(optax.global_norm(g)), float(m["theta_grad_norm"]), rtol=1e-5)
-    _, _, g_it = jax.jit(imp.iteration_with_gradient)(st0, hp, CTX)
     for x, y in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(g_it), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-8)
     assert float(m["theta_grad_norm"]) > 0
@@ -241,6 +248,6 @@ def test_hypergradient_sample_is_the_gradient_the_iteration_ascends():
     g2 = jax.jit(imp.hypergradient_sample)(st0._replace(key=jax.random.PRNGKey(7)), hp, CTX)
     assert not np.allclose(optax.global_norm(g), optax.global_norm(g2))
     # ... and constraint only has no hypergradient at all.
-    imp_c, st0_c, _, _ = _run("constraint_only", budget=0.1)
+    imp_c, st0_c = _init_only("constraint_only", hp)
     g_c = jax.jit(imp_c.hypergradient_sample)(st0_c, hp, CTX)
     assert float(optax.global_norm(g_c)) == 0.0
