@@ -86,7 +86,24 @@ def main() -> None:
     hp = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), hp)
     keys = jnp.stack([jax.random.PRNGKey(30_000 + 1000 * i + s) for _ in names for s, i in pairs])
     t0 = time.time()
-    _, m = jax.jit(jax.vmap(improver.train))(keys, hp, ctx)
+    # One program per key index (variants x explanation seeds), the same compiled program each
+    # time: a single program of all of them at once (24 runs) wedged XLA's CPU runtime twice.
+    train = jax.jit(jax.vmap(improver.train))
+    n_run = len(run_seeds)
+    order = np.arange(n_v * n_s).reshape(n_v, a.keys, n_run)  # batch index of (variant, key, seed)
+    parts = []
+    for i in range(a.keys):
+        idx = order[:, i, :].reshape(-1)
+        take = lambda t, idx=idx: jax.tree_util.tree_map(lambda x: x[idx], t)  # noqa: E731
+        _, m_i = train(keys[idx], take(hp), take(ctx))
+        parts.append((idx, jax.tree_util.tree_map(np.asarray, m_i)))
+        print(f"key {i + 1}/{a.keys} done ({time.time() - t0:.0f} s)", flush=True)
+    m = {}
+    for k in parts[0][1]:
+        full = np.zeros((n_v * n_s,) + parts[0][1][k].shape[1:], parts[0][1][k].dtype)
+        for idx, m_i in parts:
+            full[idx] = m_i[k]
+        m[k] = full
     ret = np.asarray(m["eval_return"]).reshape(n_v, n_s, -1)
     wall = time.time() - t0
     res = {"run_dir": str(a.run_dir), "improve_variant": a.improve_variant, "seeds": seeds,
