@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from utility_jax.agents.networks import MLP
 from utility_jax.explain.cost import CostConfig, CostHParams, cost_fn, cost_return, make_cost
@@ -118,6 +119,26 @@ def test_cost_is_c_max_at_C_zero_far_away_and_bandwidth_follows_the_rule():
     rep_obs, rep_act = jnp.ones((50, 5)), jnp.zeros((50, 2))
     cp2 = make_cost(rep_obs[:1], rep_act[:1], jnp.ones(1), rep_obs, rep_act, jnp.ones(50))
     np.testing.assert_allclose(float(cp2.bandwidth), CostHParams().min_bandwidth, rtol=1e-6)
+
+
+def test_fixed_action_scale_widens_the_support_of_a_nearly_constant_agent():
+    # An agent whose actions barely vary (std 0.01): with D's std the cost is 0 a small action
+    # change away; with the action space's scale (1/sqrt(3)) the same change stays inside.
+    obs, _ = _demo_set(jax.random.PRNGKey(2))
+    act = 0.3 + 0.01 * jax.random.normal(jax.random.PRNGKey(3), (obs.shape[0], 2))
+    valid = jnp.ones(obs.shape[0])
+    idx = jnp.array([5, 17, 42])
+    data = make_cost(obs[idx], act[idx], jnp.ones(3), obs, act, valid)
+    space = make_cost(obs[idx], act[idx], jnp.ones(3), obs, act, valid,
+                      CostConfig(action_scale="space"))
+    np.testing.assert_allclose(np.asarray(space.std[5:]), 1.0 / np.sqrt(3.0), rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(space.std[:5]), np.asarray(data.std[:5]))
+    moved = act[idx] + 0.2
+    assert np.all(np.asarray(cost_fn(data, obs[idx], moved)) == 0.0)
+    assert np.all(np.asarray(cost_fn(space, obs[idx], moved)) > 0.0)
+    np.testing.assert_allclose(np.asarray(cost_fn(space, obs[idx], act[idx])), 1.0, rtol=1e-6)
+    with pytest.raises(ValueError, match="action_scale"):
+        make_cost(obs[idx], act[idx], jnp.ones(3), obs, act, valid, CostConfig(action_scale="x"))
 
 
 def test_cost_return_estimates_discounted_cost_of_episodes_and_streams():

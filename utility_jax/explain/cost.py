@@ -31,6 +31,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,6 +40,11 @@ class CostConfig:
 
     bandwidth_neighbours: int = 10
     """n of the bandwidth rule: a bump's support reaches a typical pair's n-th neighbour in D."""
+    action_scale: str = "data"
+    """How the action dims are normalised: "data" (by D's per-dim std, the default) or "space"
+    (by 1/sqrt(3), the std of a uniform action on [-1, 1]). With "data" a deterministic agent
+    whose actions barely vary (std ~0.01 on ant at `cpu` scale) gives the cost a support so
+    narrow in action space that pi_hat never reaches it (experiments/cost_reach_probe.py)."""
 
 
 class CostHParams(NamedTuple):
@@ -105,13 +111,19 @@ def make_cost(pairs_obs: jax.Array, pairs_action: jax.Array, pairs_ok: jax.Array
               data_obs: jax.Array, data_action: jax.Array, data_valid: jax.Array,
               cfg: CostConfig = CostConfig(), hp: CostHParams = CostHParams()) -> CostParams:
     """CostParams for the misleading pairs (pairs_*: [K, ...]) with the normalisation and the
-    bandwidth taken from the demonstrated pairs (data_*: [N, ...])."""
+    bandwidth taken from the demonstrated pairs (data_*: [N, ...]; the action dims by
+    ``cfg.action_scale``)."""
+    if cfg.action_scale not in ("data", "space"):
+        raise ValueError(f"CostConfig.action_scale must be 'data' or 'space', got "
+                         f"{cfg.action_scale!r}")
     O, A = data_obs.shape[-1], data_action.shape[-1]
     x = jnp.concatenate([data_obs, data_action], axis=-1)
     w = data_valid / jnp.maximum(data_valid.sum(), 1.0)
     mean = jnp.sum(w[:, None] * x, axis=0)
     std = jnp.sqrt(jnp.sum(w[:, None] * jnp.square(x - mean), axis=0))
     std = jnp.maximum(std, 1e-6 + 1e-3 * jnp.mean(std))
+    if cfg.action_scale == "space":
+        std = std.at[O:].set(jnp.asarray(1.0 / np.sqrt(3.0), std.dtype))
     weight = jnp.concatenate([jnp.full((O,), 1.0 / O), jnp.full((A,), 1.0 / A)])
     z = (x - mean) / std
     centers = (jnp.concatenate([pairs_obs, pairs_action], axis=-1) - mean) / std
