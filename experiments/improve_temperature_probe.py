@@ -44,6 +44,40 @@ VARIANTS: dict[str, dict] = {
 }
 
 
+def rebuilt_costs(a, saved, env, ecfg, loaded, seeds, frac, cfg):
+    """Per batch entry: the cost rebuilt on the same C with ``--cost-action-scale`` and its
+    budget b = frac * J_c(pi_hat) under that cost; plus what was measured, for the JSON."""
+    import importlib.util
+
+    from utility_jax.agents.sac import policy_mode
+    from utility_jax.explain.cost import CostHParams, cost_return, make_cost
+    from utility_jax.explain.demos import collect_demos
+
+    spec = importlib.util.spec_from_file_location(
+        "explain_throughput", Path(__file__).resolve().parents[1] / "benchmarks" / "explain_throughput.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    sac, actor = bench.load_agent_run(a.run_dir, env)
+    agent = lambda o, k: policy_mode(sac.nets, actor, o)  # noqa: E731
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
+    ccfg = dataclasses.replace(ecfg.cost, action_scale=a.cost_action_scale)
+    per_seed, info = {}, {"rebuilt_cost": {}}
+    for s, ex in loaded.items():
+        dd = jax.jit(lambda k: collect_demos(env, agent, k, ecfg.num_demos, keep_states=False))(
+            jax.random.PRNGKey(70_000 + s))
+        cp = make_cost(ex.pairs.obs, ex.pairs.action, ex.pairs.ok, flat(dd.obs), flat(dd.action),
+                       flat(dd.valid), ccfg, CostHParams())
+        ph = jax.jit(lambda k, ex=ex: collect_demos(env, ex.pi_hat(), k, 32, keep_states=False))(
+            jax.random.PRNGKey(80_000 + s))
+        jc = float(cost_return(cp, ph.obs, ph.action, ph.step, cfg.sac.discount, ph.valid))
+        per_seed[s] = (cp, frac * jc)
+        info["rebuilt_cost"][str(s)] = {"bandwidth": float(cp.bandwidth), "jc_pi_hat": jc,
+                                        "budget": frac * jc}
+        print(f"seed {s}: cost with action_scale={a.cost_action_scale}: h {float(cp.bandwidth):.3f}, "
+              f"J_c(pi_hat) {jc:.4f}, b {frac * jc:.4f}", flush=True)
+    return [per_seed[s][0] for s in seeds], [per_seed[s][1] for s in seeds], info
+
+
 def main() -> None:
     """Load the run's explanations, run every seed x variant and write the JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
@@ -57,6 +91,10 @@ def main() -> None:
                         "every variant gets the same keys, so variants are compared paired")
     p.add_argument("--seed-indices", default=None,
                    help="comma-separated seeds of the run to use (0-based; default: all)")
+    p.add_argument("--cost-action-scale", choices=("data", "space"), default=None,
+                   help="rebuild each seed's cost on the same C with CostConfig.action_scale (from "
+                        "fresh deterministic demonstrations of the run's agent, seed 0's actor) "
+                        "and take b from J_c of 32 fresh pi_hat episodes under it")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args()
 
@@ -77,10 +115,15 @@ def main() -> None:
     frac = saved.get("budget_fraction", 0.5)
     ref = saved.get("budget_reference", "pi_hat")
     budgets = [frac * reference_cost_return(e, ref) for e in exs]
+    costs = [None] * len(exs)
+    cost_info = {}
+    if a.cost_action_scale:
+        costs, budgets, cost_info = rebuilt_costs(a, saved, env, ecfg, loaded, seeds, frac, cfg)
 
     # Batch = variants x seeds (variant-major).
     n_v, n_s = len(names), len(exs)
-    ctx = _stack([ImproveContext.from_explanation(e) for _ in names for e in exs])
+    ctx = _stack([ImproveContext.from_explanation(e, costs[j]) for _ in names
+                  for j, e in enumerate(exs)])
     hp = _stack([ImproveHParams(budget=budgets[j], **VARIANTS[v])
                 for v in names for j in range(n_s)])
     hp = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), hp)
@@ -108,7 +151,8 @@ def main() -> None:
     wall = time.time() - t0
     res = {"run_dir": str(a.run_dir), "improve_variant": a.improve_variant, "seeds": seeds,
            "key_index": [i for _, i in pairs],
-           "budgets": budgets, "variants": {},
+           "budgets": budgets, "cost_action_scale": a.cost_action_scale, **cost_info,
+           "variants": {},
            "pi_hat_return": [e.metrics.get("pi_hat_return") for e in exs],
            "device": jax.devices()[0].device_kind, "jax": jax.__version__, "wall_s": wall}
     for i, v in enumerate(names):
