@@ -33,8 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from utility_jax.envs import make_env
-from utility_jax.explain import explain_preset, load_explanation
+from utility_jax.explain import explain_preset
 from utility_jax.explain.cost import CostHParams, make_cost
 from utility_jax.explain.demos import collect_demos
 
@@ -77,11 +76,9 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args()
 
-    saved = json.loads((a.run_dir / "config.json").read_text())
-    env = make_env(saved["task"], delay=saved["delay"], episode_length=saved["episode_length"])
-    seed = saved.get("seed", 0) + a.seed_index
-    ex = load_explanation(a.run_dir / "explain" / f"seed{seed}", env,
-                          explain_preset(saved["preset"]))
+    from run_dir_tools import deterministic_agent, load_seed_explanation
+
+    saved, env, seed, ex = load_seed_explanation(a.run_dir, a.seed_index)
     cp = ex.cost_params
     radius = float(np.sqrt(2.0 * np.log(1.0 / float(cp.cutoff))))
     res = {"run_dir": str(a.run_dir), "seed": seed, "episodes": a.episodes,
@@ -90,16 +87,7 @@ def main() -> None:
            "cost_return_pi_hat": ex.metrics.get("cost_return_pi_hat"),
            "cost_return_demos": ex.metrics.get("cost_return_demos"), "policies": {}}
     # Counterfactual cost: same C, actions normalised by the action space's scale.
-    import importlib.util
-
-    from utility_jax.agents.sac import policy_mode
-
-    spec = importlib.util.spec_from_file_location(
-        "explain_throughput", Path(__file__).resolve().parents[1] / "benchmarks" / "explain_throughput.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    sac, actor = bench.load_agent_run(a.run_dir, env)
-    agent = lambda o, k: policy_mode(sac.nets, actor, o)  # noqa: E731
+    agent = deterministic_agent(a.run_dir, env)
     dd = jax.jit(lambda k: collect_demos(env, agent, k, a.demos, keep_states=False))(
         jax.random.PRNGKey(70_000 + seed))
     flat = lambda x: x.reshape(-1, x.shape[-1])  # noqa: E731

@@ -40,8 +40,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from utility_jax.envs import make_env
-from utility_jax.explain import explain_preset, load_explanation
 from utility_jax.explain.cost import cost_fn
 from utility_jax.explain.irl import scaled_reward_fn
 from utility_jax.improve import ImproveContext, ImproveHParams, Improver
@@ -88,11 +86,9 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args()
 
-    saved = json.loads((a.run_dir / "config.json").read_text())
-    env = make_env(saved["task"], delay=saved["delay"], episode_length=saved["episode_length"])
-    seed = saved.get("seed", 0) + a.seed_index
-    ex = load_explanation(a.run_dir / "explain" / f"seed{seed}", env,
-                          explain_preset(saved["preset"]))
+    from run_dir_tools import load_seed_explanation
+
+    saved, env, seed, ex = load_seed_explanation(a.run_dir, a.seed_index)
     cfg = dataclasses.replace(improve_preset(saved["preset"]), variant=a.variant)
     if a.num_envs:
         n, s = a.num_envs, cfg.sac

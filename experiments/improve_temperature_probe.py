@@ -47,18 +47,12 @@ VARIANTS: dict[str, dict] = {
 def rebuilt_costs(a, saved, env, ecfg, loaded, seeds, frac, cfg):
     """Per batch entry: the cost rebuilt on the same C with ``--cost-action-scale`` and its
     budget b = frac * J_c(pi_hat) under that cost; plus what was measured, for the JSON."""
-    import importlib.util
+    from run_dir_tools import deterministic_agent
 
-    from utility_jax.agents.sac import policy_mode
     from utility_jax.explain.cost import CostHParams, cost_return, make_cost
     from utility_jax.explain.demos import collect_demos
 
-    spec = importlib.util.spec_from_file_location(
-        "explain_throughput", Path(__file__).resolve().parents[1] / "benchmarks" / "explain_throughput.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    sac, actor = bench.load_agent_run(a.run_dir, env)
-    agent = lambda o, k: policy_mode(sac.nets, actor, o)  # noqa: E731
+    agent = deterministic_agent(a.run_dir, env)
     flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
     ccfg = dataclasses.replace(ecfg.cost, action_scale=a.cost_action_scale)
     per_seed, info = {}, {"rebuilt_cost": {}}
