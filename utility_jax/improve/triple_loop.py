@@ -483,8 +483,7 @@ class Improver:
 
         For measuring the estimator (e.g. its signal-to-noise ratio over many keys at one state,
         experiments/hypergradient_snr.py); the training path is `iteration`."""
-        st, batch, _, lam_last, _, _ = self._middle(st, hp, ctx)
-        return self._outer_gradient(st, hp, batch, lam_last)[0]
+        return self.iteration_with_gradient(st, hp, ctx)[2]
 
     def iteration(self, st: ImproveState, hp: ImproveHParams, ctx: ImproveContext):
         """One outer iteration (module docstring)."""
