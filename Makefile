@@ -15,11 +15,19 @@ install: $(BIN)/python
 run: install
 	$(BIN)/python -m utility_jax.run --task ant
 
+# Tests share one persistent XLA compilation cache (fresh per `make test`, removed afterwards):
+# many tests compile the same tiny programs (the CLI's stages, resumed runs), and a compile
+# served from the cache is bit-identical to a fresh one.
+TEST_ENV := JAX_PLATFORMS=cpu JAX_DISABLE_MOST_OPTIMIZATIONS=1 \
+	JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.2 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0
+
 test: install
-	JAX_PLATFORMS=cpu JAX_DISABLE_MOST_OPTIMIZATIONS=1 $(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
+	cache=$$(mktemp -d) && trap 'rm -rf "$$cache"' EXIT && \
+	$(TEST_ENV) JAX_COMPILATION_CACHE_DIR="$$cache" \
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
 
 test-fast: install
-	JAX_PLATFORMS=cpu JAX_DISABLE_MOST_OPTIMIZATIONS=1 $(BIN)/python -m pytest -q -m "not slow"
+	$(TEST_ENV) $(BIN)/python -m pytest -q -m "not slow"
 
 bench: install
 	$(BIN)/python benchmarks/sac_throughput.py

@@ -41,6 +41,8 @@ def test_kill_and_resume_equals_uninterrupted(tmp_path):
     cut = run.main(TINY + ["--out", str(tmp_path), "--name", "cut", "--stop-after-chunks", "1"])
     assert not (cut / "agent" / "evaluation.json").exists()
     run.main(["--resume", str(cut), "--no-progress"])
+    # The resumed run is still an --agent-only run: no explanation or improvement stage.
+    assert not (cut / "explain").exists() and "--agent-only" in (cut / "report.md").read_text()
     name_a, a = _final_state(full)
     name_b, b = _final_state(cut)
     assert name_a == name_b

@@ -91,7 +91,8 @@ class RunArgs:
     """Which policy of the agent is demonstrated to the explanation: deterministic (the one whose
     return is reported as the agent's) or stochastic (its sampled actions, as in training)."""
     agent_only: bool = False
-    """Run only the agent and evaluate stages."""
+    """Run only the agent and evaluate stages. A resumed --agent-only run stays one unless
+    --no-agent-only is given, which goes on to the explanation and improvement stages."""
 
 
 def _config_record(args: RunArgs, preset: str, cfg) -> dict:
@@ -102,7 +103,8 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
         "preset": preset, "seeds": args.seeds, "seed": args.seed, "methods": list(args.methods),
         "agent_algo": args.agent_algo, "improve_chunks": args.improve_chunks,
         "budget_fraction": args.budget_fraction, "budget_reference": args.budget_reference,
-        "demo_policy": args.demo_policy, "agent": dataclasses.asdict(cfg),
+        "demo_policy": args.demo_policy, "agent_only": args.agent_only,
+        "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
         "backend": jax.default_backend(),
         "devices": [str(d) for d in jax.devices()],
@@ -152,6 +154,9 @@ def main(argv: list[str] | None = None) -> Path:
                 setattr(args, field, saved[field])
         # Run directories from before --demo-policy demonstrated the stochastic policy.
         args.demo_policy = saved.get("demo_policy", "stochastic")
+        # An --agent-only run resumes as one; --no-agent-only goes on to explain and improve.
+        if "agent_only" not in args._explicit and "no_agent_only" not in args._explicit:
+            args.agent_only = saved.get("agent_only", False)
         if "methods" not in args._explicit and "methods" in saved:
             args.methods = tuple(saved["methods"])
         args.agent_algo = saved.get("agent_algo", "sac")
