@@ -27,6 +27,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 SETTINGS = {"delayed": (20, 100), "dense": (0, 100), "delayed1000": (20, 1000),
             "dense1000": (0, 1000)}
 """setting -> (delay, episode length)."""
@@ -134,13 +136,36 @@ def collect(out: Path) -> dict:
     return table
 
 
-def render(out: Path) -> str:
-    """Markdown of every table with data under ``out`` (ours: mean ± std, 95% bootstrap CI and the
-    relative improvement over the agent of the same run; the paper's relative improvements)."""
-    import numpy as np
+def cell_text(v: dict, *, is_agent: bool = False) -> str:
+    """One table cell: mean ± std [95% bootstrap CI] of the per-seed final returns and, for a
+    method, its paired difference from the agent (and from SAC continued) with the CI of that
+    difference, plus the relative improvement over the agent when it means something.
 
+    The percentage is left out when the agent's mean is within one std of 0 (a weak agent): a
+    ratio to a number that is zero within noise is not a measurement (session 8's GPU agent,
+    -2.1 ± 4.1, turned a -20 difference into -956%)."""
     from utility_jax.report.stats import summarise_cell
 
+    s = summarise_cell(v["final"], v["agent"], v.get("continued"))
+    lo, hi = s["ci95"]
+    txt = f"{s['mean']:.1f} ± {s['std']:.1f} [{lo:.1f}, {hi:.1f}]"
+    if is_agent:
+        return txt
+    va = s["vs_agent"]
+    txt += f"<br>{va['mean_diff']:+.1f} [{va['ci'][0]:+.1f}, {va['ci'][1]:+.1f}] vs agent"
+    a_mean, a_std = s["vs_agent"]["reference_mean"], float(np.std(v["agent"], ddof=1)) \
+        if len(v["agent"]) > 1 else 0.0
+    if va["rel_pct"] is not None and abs(a_mean) > a_std:
+        txt += f" ({va['rel_pct']:+.0f}%)"
+    vc = s["vs_continued"]
+    if vc is not None and v.get("continued") != v["final"]:
+        txt += f"<br>{vc['mean_diff']:+.1f} [{vc['ci'][0]:+.1f}, {vc['ci'][1]:+.1f}] vs continued"
+    return txt
+
+
+def render(out: Path) -> str:
+    """Markdown of every table with data under ``out`` (each cell: see `cell_text`; every method
+    is compared with the agent and SAC continued of its own run, paired by seed)."""
     data = collect(out)
     lines: list[str] = []
     for title, (setting, cols) in TABLES.items():
@@ -157,12 +182,7 @@ def render(out: Path) -> str:
                 if v is None:
                     out_cells.append("—")
                     continue
-                s = summarise_cell(v["final"], v["agent"], v.get("continued"))
-                txt = f"{s['mean']:.1f} ± {s['std']:.1f}"
-                if c != "SAC agent":
-                    rel = s["vs_agent"].get("rel_pct")
-                    txt += f"<br>{rel:+.1f}% vs agent" if rel is not None else ""
-                out_cells.append(txt)
+                out_cells.append(cell_text(v, is_agent=c == "SAC agent"))
             lines.append(f"| {task} | " + " | ".join(out_cells) + " |")
         lines.append("")
     # Table 10: wall time of each method's stage relative to SAC continued (same runs).
@@ -181,7 +201,6 @@ def render(out: Path) -> str:
         lines += [f"| {n} | " + " | ".join(f"{r[c]:.2f}x" if c in r else "—" for c in cols) + " |"
                   for n, r in rows]
         lines.append("")
-    del np
     return "\n".join(lines)
 
 

@@ -42,3 +42,21 @@ def test_cell_is_recorded_skipped_when_done_and_rendered(tmp_path, capsys):
     row = next(ln for ln in md.splitlines() if ln.startswith("| point_mass") and "Table 2" not in ln)
     assert "±" in row and "vs agent" in row
     assert "### Table 10" in md and (out / "tables.md").exists()
+
+
+def test_cell_shows_paired_differences_and_drops_a_percentage_of_an_agent_at_zero():
+    pt = _load()
+    from utility_jax.report.stats import summarise_cell
+
+    strong = {"final": [60.0, 70.0, 80.0], "agent": [40.0, 50.0, 45.0], "continued": [41., 52., 40.]}
+    txt = pt.cell_text(strong)
+    s = summarise_cell(strong["final"], strong["agent"], strong["continued"])
+    assert f"{s['vs_agent']['mean_diff']:+.1f} [{s['vs_agent']['ci'][0]:+.1f}" in txt
+    assert "vs continued" in txt and f"({s['vs_agent']['rel_pct']:+.0f}%)" in txt
+    lo, hi = s["ci95"]
+    assert txt.startswith(f"70.0 ± 10.0 [{lo:.1f}, {hi:.1f}]")
+    # An agent whose mean is within one std of 0: the difference stays, the percentage goes.
+    weak = {"final": [27.2, -63.5, -31.2], "agent": [-6.9, 0.5, 0.0], "continued": None}
+    txt = pt.cell_text(weak)
+    assert "vs agent" in txt and "%" not in txt and "vs continued" not in txt
+    assert pt.cell_text(weak, is_agent=True).count("[") == 1

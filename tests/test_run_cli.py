@@ -92,6 +92,12 @@ def test_full_pipeline_end_to_end_and_kill_resume_equals_uninterrupted(tmp_path)
     assert set(rep["final_returns"]) == {"SAC agent", "SAC continued", "UTILITY"}
     for f in ("report.md", "returns.png", "dual.png", "explain/seed0/explanation.json"):
         assert (full / f).exists(), f
+    # Each method's chunks after the first (compile excluded) are timed, and compared per env step.
+    for m in ("utility", "sac"):
+        t = rep["stage_timing"][m]
+        assert t["chunks_run"] == 2 and 0 < t["steady_chunk_s"] <= t["loop_s"]
+        assert t["env_steps_per_chunk"] > 0
+    assert rep["steady_wall_ratio_vs_sac_continued"]["UTILITY"] > 0
     # Killed during the agent stage, then resumed: every later stage runs and ends identically.
     cut = run.main(PIPE + ["--out", str(tmp_path), "--name", "cut", "--stop-after-chunks", "1"])
     assert not (cut / "report.json").exists()
@@ -101,3 +107,13 @@ def test_full_pipeline_end_to_end_and_kill_resume_equals_uninterrupted(tmp_path)
         name_b, b = _final_state(cut, stage)
         assert name_a == name_b
         assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a), stage
+
+
+def test_steady_chunk_timing_leaves_out_the_first_chunk():
+    from utility_jax.pipeline import steady_chunk_timing
+
+    recs = [{"chunk": c, "seed": s, "env_steps": 100.0 * (c + 1)} for c in range(4) for s in (0, 1)]
+    t = steady_chunk_timing({"chunks_run": 3, "first_chunk_s": 10.0, "loop_s": 14.0}, recs)
+    # Chunks 1-3 ran here (chunk 0 before a resume): (14 - 10) s over the 2 chunks after the first.
+    assert t == {"steady_chunk_s": 2.0, "env_steps_per_chunk": 100.0, "steady_s_per_env_step": 0.02}
+    assert steady_chunk_timing({"chunks_run": 1, "first_chunk_s": 1.0, "loop_s": 1.0}, recs) is None

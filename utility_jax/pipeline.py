@@ -268,10 +268,11 @@ def _rice_constraint_context(env, cfg: PipelineConfig, run_dir: Path, ts, agent:
 
 def _run_baseline(env, cfg: PipelineConfig, ccfg: Any, method: str, ts, out_dir: Path, *,
                   seed: int, seeds: int, checkpoint_every: int, progress: bool, log,
-                  mesh=None) -> None:
+                  mesh=None) -> dict:
     """Run (or resume) a baseline that fine-tunes the agent's whole state (RICE, SIL, LIR) with
     the agent's own algorithm (``ccfg``, the "<agent> continued" config, selects it: SAC, TD3 or
-    PPO), for the same env steps and with the same evaluation as "<agent> continued"."""
+    PPO), for the same env steps and with the same evaluation as "<agent> continued". Returns
+    `run_chunks`' timing."""
     from utility_jax.baselines import BudgetConfig, make_improver, method_config
 
     budget = BudgetConfig(env_steps=ccfg.num_chunks * ccfg.steps_per_env_chunk, sac=ccfg)
@@ -282,10 +283,10 @@ def _run_baseline(env, cfg: PipelineConfig, ccfg: Any, method: str, ts, out_dir:
         f"{budget.algo.upper()} agent's whole state, fine-tuning with {budget.algo.upper()}")
     init = jax.jit(jax.vmap(lambda k, h, a: imp.init(a, k, h, mhp)[0]))
     chunk = jax.jit(jax.vmap(lambda st, h: imp.chunk(st, h, mhp)), donate_argnums=(0,))
-    run_chunks(init, lambda st, h, a: chunk(st, h), budget.num_chunks, out_dir, seed=seed,
-               seeds=seeds, hps=sweep_hparams(imp.agent_hparams(), seeds), context=ts,
-               checkpoint_every=checkpoint_every, progress=progress, desc=METHOD_LABELS[method],
-               mesh=mesh)
+    return run_chunks(init, lambda st, h, a: chunk(st, h), budget.num_chunks, out_dir, seed=seed,
+                      seeds=seeds, hps=sweep_hparams(imp.agent_hparams(), seeds), context=ts,
+                      checkpoint_every=checkpoint_every, progress=progress,
+                      desc=METHOD_LABELS[method], mesh=mesh)[2]
 
 
 def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, seeds: int,
@@ -325,6 +326,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
     records: dict[str, list[dict]] = {}
     method_budgets: dict[str, list[float]] = {}
     improvers: dict[str, Any] = {}
+    timings: dict[str, dict] = {}
     for method in methods:
         out_dir = run_dir / method_dir(method)
         label = method_label(method, cfg.agent_algo)
@@ -347,24 +349,27 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
             log(f"[utility_jax] {label} (variant {icfg.variant}): {icfg.sac.total_env_steps} env "
                 f"steps from pi_hat" + (f", budget b = {np.round(b, 4).tolist()}"
                                         if icfg.constrained else ""))
-            run_chunks(jax.jit(jax.vmap(improver.init)),
-                       jax.jit(jax.vmap(improver.chunk), donate_argnums=(0,)),
-                       icfg.num_chunks, out_dir, seed=seed, seeds=seeds, hps=hps, context=ctx,
-                       checkpoint_every=checkpoint_every, progress=progress, desc=label, mesh=mesh)
+            timings[method] = run_chunks(
+                jax.jit(jax.vmap(improver.init)),
+                jax.jit(jax.vmap(improver.chunk), donate_argnums=(0,)),
+                icfg.num_chunks, out_dir, seed=seed, seeds=seeds, hps=hps, context=ctx,
+                checkpoint_every=checkpoint_every, progress=progress, desc=label, mesh=mesh)[2]
         elif method == "sac":
             cont = make_agent(cfg.agent_algo, env, ccfg)
             log(f"[utility_jax] {label}: {ccfg.num_chunks * ccfg.steps_per_env_chunk} env steps "
                 "from the agent's whole state")
             # Starts from the agent's whole state (networks, temperature, optimisers, buffer, envs).
-            run_chunks(lambda k, h, c: jax.tree_util.tree_map(jnp.copy, ts),
-                       jax.jit(jax.vmap(lambda s, h, c, cont=cont: cont.chunk(s, h, None),
-                                        in_axes=(0, 0, None)), donate_argnums=(0,)),
-                       ccfg.num_chunks, out_dir, seed=seed, seeds=seeds,
-                       hps=sweep_hparams(default_hparams(cont), seeds), context=None,
-                       checkpoint_every=checkpoint_every, progress=progress, desc=label, mesh=mesh)
+            timings[method] = run_chunks(
+                lambda k, h, c: jax.tree_util.tree_map(jnp.copy, ts),
+                jax.jit(jax.vmap(lambda s, h, c, cont=cont: cont.chunk(s, h, None),
+                                 in_axes=(0, 0, None)), donate_argnums=(0,)),
+                ccfg.num_chunks, out_dir, seed=seed, seeds=seeds,
+                hps=sweep_hparams(default_hparams(cont), seeds), context=None,
+                checkpoint_every=checkpoint_every, progress=progress, desc=label, mesh=mesh)[2]
         else:
-            _run_baseline(env, cfg, ccfg, method, ts, out_dir, seed=seed, seeds=seeds,
-                          checkpoint_every=checkpoint_every, progress=progress, log=log, mesh=mesh)
+            timings[method] = _run_baseline(env, cfg, ccfg, method, ts, out_dir, seed=seed,
+                                            seeds=seeds, checkpoint_every=checkpoint_every,
+                                            progress=progress, log=log, mesh=mesh)
         walls[method] = time.perf_counter() - t
         records[label] = read_jsonl(out_dir / "metrics.jsonl")
         for r in records[label]:
@@ -442,4 +447,30 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
             for m in methods if m != "sac"}
         if "utility" in walls:
             summary["improve_over_continued_wall_ratio"] = walls["utility"] / max(walls["sac"], 1e-9)
+    steady = {m: steady_chunk_timing(t, records[method_label(m, cfg.agent_algo)])
+              for m, t in timings.items()}
+    summary["stage_timing"] = {m: {**timings[m], **(steady[m] or {})} for m in timings}
+    per = (steady.get("sac") or {}).get("steady_s_per_env_step")
+    if per:
+        summary["steady_wall_ratio_vs_sac_continued"] = {
+            method_label(m, cfg.agent_algo): v["steady_s_per_env_step"] / per
+            for m, v in steady.items() if v and v["steady_s_per_env_step"] and m != "sac"}
     return {"summary": summary, "figures": figures}
+
+
+def steady_chunk_timing(timing: dict, records: list[dict]) -> dict | None:
+    """Seconds per chunk and per env step of a stage's chunks after its first (which includes
+    the chunk's compilation), from `run_chunks`' timing and the stage's metrics records; None
+    when fewer than two chunks ran in this process (e.g. a resumed stage with one left).
+
+    The ratio of two methods' `steady_s_per_env_step` is their cost for the same env steps with
+    compilation taken out; each chunk's checkpoint save is included, as in the stage's wall."""
+    n = timing.get("chunks_run", 0)
+    if n < 2 or timing.get("first_chunk_s") is None:
+        return None
+    chunks = sorted({r["chunk"] for r in records})[-n:]
+    steps = {r["chunk"]: r["env_steps"] for r in records}
+    per_chunk_steps = (steps[chunks[-1]] - steps[chunks[0]]) / (n - 1)
+    s = (timing["loop_s"] - timing["first_chunk_s"]) / (n - 1)
+    return {"steady_chunk_s": s, "env_steps_per_chunk": per_chunk_steps,
+            "steady_s_per_env_step": s / per_chunk_steps if per_chunk_steps > 0 else None}

@@ -118,7 +118,8 @@ def write_report(run_dir: Path, summary: dict[str, Any], figures: list[str]) -> 
             lines.append(f"- demonstrations: the agent's {summary['demo_policy']} policy")
         lines += [f"- {k}: {v:.4g}" if isinstance(v, float) else f"- {k}: {v}"
                   for k, v in ex.items()]
-    for k in ("stage_wall_s", "wall_ratio_vs_sac_continued", "method_budgets"):
+    for k in ("stage_wall_s", "wall_ratio_vs_sac_continued",
+              "steady_wall_ratio_vs_sac_continued", "method_budgets"):
         if summary.get(k):
             lines += ["", f"- {k}: {summary[k]}"]
     lines += [""] + [f"![{f}]({f})" for f in figures] + [""]
