@@ -153,3 +153,53 @@ def test_q_regression_fits_probe_action_with_high_heldout_r2():
     _, m = jax.jit(lambda d, k: fit_q(d, k, cfg, MCQHParams(q_lr=3e-3)))(data, jax.random.PRNGKey(2))
     assert float(m["q_r2_heldout"]) > 0.95, m
     assert float(m["q_r2_ceiling_heldout"]) == 1.0  # deterministic targets: no Monte-Carlo noise
+
+
+def _noisy_set(key, n_states=64, per_state=8, noise=1.0):
+    """A synthetic regression set: Q = sin(3 s) + a, targets with Monte-Carlo-like noise."""
+    from utility_jax.explain.mc_q import RegressionSet
+
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    s = jnp.repeat(jax.random.uniform(k1, (n_states, 2), minval=-1, maxval=1), per_state, 0)
+    a = jax.random.uniform(k2, (n_states * per_state, 1), minval=-1, maxval=1)
+    q = jnp.sin(3 * s[:, 0]) + a[:, 0]
+    ret = (q + noise * jax.random.normal(k3, q.shape))[:, None]
+    sid = jnp.repeat(jnp.arange(n_states, dtype=jnp.int32), per_state)
+    held = (sid >= n_states - n_states // 4).astype(jnp.float32)
+    return RegressionSet(obs=s, action=a, feat=jnp.zeros((q.shape[0], 1)), returns=ret,
+                         weight=jnp.ones_like(q), state_id=sid, heldout=held,
+                         from_demo=jnp.ones_like(q)), q, k4
+
+
+def test_early_stopping_beats_overfitting_and_never_looks_at_the_heldout_states():
+    data, q_true, k = _noisy_set(jax.random.PRNGKey(0))
+    base = dict(num_states=64, q_hidden=(128, 128), q_steps=3000, q_batch=64,
+                heldout_fraction=0.25, q_ensemble=1)
+    fit = lambda cfg: jax.jit(lambda d, kk: fit_q(d, kk, cfg, MCQHParams(q_lr=3e-3)))
+    es_cfg = MCQConfig(**base, validation_fraction=0.2, eval_every=50)
+    full_cfg = MCQConfig(**base, validation_fraction=0.0)
+    q_es, m_es = fit(es_cfg)(data, k)
+    q_full, m_full = fit(full_cfg)(data, k)
+    from utility_jax.explain.mc_q import QNet
+
+    net = QNet((128, 128))
+    held = np.asarray(data.heldout) > 0
+    err = lambda qp: float(np.mean((np.asarray(net.apply(qp, data.obs, data.action, data.feat))
+                                    - np.asarray(q_true))[held] ** 2))
+    # 3000 steps on 48 noisy states overfit: the stopped fit is closer to the true Q off-sample.
+    assert int(m_es["q_best_step"]) < 3000 and int(m_full["q_best_step"]) == 3000
+    assert err(q_es) < 0.8 * err(q_full), (err(q_es), err(q_full))
+    assert float(m_es["q_r2_heldout"]) > float(m_full["q_r2_heldout"])
+    # The held-out targets play no part in the fit: replacing them changes nothing.
+    other = data._replace(returns=jnp.where(data.heldout[:, None] > 0, 1e3, data.returns))
+    q_other, _ = fit(es_cfg)(other, k)
+    for x, y in zip(jax.tree_util.tree_leaves(q_es), jax.tree_util.tree_leaves(q_other),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # Bad early-stopping settings are refused.
+    import pytest
+
+    with pytest.raises(ValueError, match="validation_fraction"):
+        MCQConfig(validation_fraction=0.9).validate()
+    with pytest.raises(ValueError, match="eval_every"):
+        MCQConfig(q_steps=10, eval_every=20).validate()

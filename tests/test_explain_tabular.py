@@ -19,11 +19,11 @@ from utility_jax.explain.demos import collect_demos, flatten_pairs
 from utility_jax.explain.mc_q import (
     MCQConfig,
     MCQHParams,
-    QNet,
     build_regression_set,
     fit_q,
     mc_returns,
     q_features,
+    q_net_of,
 )
 from utility_jax.explain.misleading import MisleadingConfig, misleading_level
 from utility_jax.tabular.evaluation import q_value
@@ -141,7 +141,7 @@ def test_misleading_level_and_top_k_match_the_exact_ones():
     fl = flatten_pairs(demos)
     feat = q_features(env, demos.states, cfg).reshape(fl["obs"].shape[0], -1)
     mis = MisleadingConfig(top_k=4, policy_candidates=4, uniform_candidates=16, ascent_starts=0)
-    lv = jax.jit(lambda k: misleading_level(QNet(cfg.q_hidden).apply, q_params, fl["obs"],
+    lv = jax.jit(lambda k: misleading_level(q_net_of(cfg).apply, q_params, fl["obs"],
                                             fl["action"], feat, k, policy_fn, logpi, mis))(
         jax.random.PRNGKey(3))
 

@@ -76,6 +76,14 @@ class MCQConfig:
     """Minibatch size of the regression."""
     heldout_fraction: float = 0.2
     """Fraction of the states (with all their actions) held out to measure R^2."""
+    validation_fraction: float = 0.15
+    """Fraction of the states (taken from the training states, never from the held-out ones)
+    whose loss picks the early-stopping point; 0 turns early stopping off."""
+    eval_every: int = 50
+    """Adam steps between two validation losses (early stopping keeps the best of them)."""
+    q_ensemble: int = 5
+    """Members of Q_omega, fitted from independent initialisations and minibatch orders; Q_omega
+    is their mean (1: one network, as before session 8)."""
 
     @property
     def actions_per_state(self) -> int:
@@ -95,7 +103,13 @@ class MCQConfig:
             raise ValueError("demo_state_fraction must be in [0, 1]")
         if not 0.0 < self.heldout_fraction < 1.0:
             raise ValueError("heldout_fraction must be in (0, 1)")
-        for name in ("num_states", "num_rollouts", "q_steps", "q_batch", "rollout_episodes"):
+        if not 0.0 <= self.validation_fraction < 1.0 - self.heldout_fraction:
+            raise ValueError("validation_fraction must be in [0, 1 - heldout_fraction)")
+        if self.validation_fraction > 0 and not 1 <= self.eval_every <= self.q_steps:
+            raise ValueError(f"eval_every must be in [1, q_steps={self.q_steps}], "
+                             f"got {self.eval_every}")
+        for name in ("num_states", "num_rollouts", "q_steps", "q_batch", "rollout_episodes",
+                     "q_ensemble"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.num_states < 2:
@@ -341,6 +355,9 @@ class QNet:
 
     hidden: tuple[int, ...]
     """Hidden layer widths."""
+    ensemble: int = 1
+    """Members; with more than 1 every QParams leaf has a leading member axis and Q_omega is the
+    members' mean."""
 
     @property
     def module(self) -> MLP:
@@ -352,10 +369,21 @@ class QNet:
         """The raw input vector (obs, action, feat)."""
         return jnp.concatenate([obs, action, feat], axis=-1)
 
-    def apply(self, q: QParams, obs, action, feat) -> jax.Array:
-        """Q_omega for batched inputs (any common leading shape)."""
+    def apply_member(self, q: QParams, obs, action, feat) -> jax.Array:
+        """One member's Q for batched inputs (any common leading shape)."""
         x = (self.features(obs, action, feat) - q.x_mean) / q.x_std
         return self.module.apply(q.net, x)[..., 0] * q.y_std + q.y_mean
+
+    def apply(self, q: QParams, obs, action, feat) -> jax.Array:
+        """Q_omega for batched inputs (any common leading shape): the members' mean."""
+        if self.ensemble == 1:
+            return self.apply_member(q, obs, action, feat)
+        return jnp.mean(jax.vmap(lambda m: self.apply_member(m, obs, action, feat))(q), axis=0)
+
+
+def q_net_of(cfg: "MCQConfig") -> QNet:
+    """The Q_omega network of a configuration."""
+    return QNet(tuple(cfg.q_hidden), cfg.q_ensemble)
 
 
 def _wmoments(x, w):
@@ -376,25 +404,79 @@ def r_squared(pred: jax.Array, target: jax.Array, weight: jax.Array) -> jax.Arra
 def fit_q(data: RegressionSet, key: jax.Array, cfg: MCQConfig, hp: MCQHParams = MCQHParams()):
     """Regress Q_omega on the Monte-Carlo means of the training states (appendix B.2).
 
+    With ``cfg.validation_fraction > 0`` (the default) a block of the training states is set
+    aside for validation and the parameters with the lowest validation loss, checked every
+    ``cfg.eval_every`` Adam steps, are returned (early stopping: with M noisy rollouts per (s, a)
+    the full ``q_steps`` overfit the noise, and the misleading level's max over candidate actions
+    then picks up that error; docs/explain.md section 3). The held-out states stay untouched.
+    With ``cfg.q_ensemble > 1`` that many members are fitted (vmapped, keys split from ``key``)
+    and the returned QParams carry a leading member axis; the metrics are those of their mean.
+
     Returns (QParams, metrics) with ``q_r2_heldout`` / ``q_r2_train`` (R^2 against the
-    Monte-Carlo means), ``q_r2_ceiling_heldout`` (the R^2 a perfect Q would get against targets
-    carrying the Monte-Carlo noise var/M, i.e. 1 - noise / total variance), the regression loss and
-    the target scale.
+    Monte-Carlo means; train = the states fitted), ``q_best_step`` (the Adam step kept),
+    ``q_r2_ceiling_heldout`` (the R^2 a perfect Q would get against targets carrying the
+    Monte-Carlo noise var/M, i.e. 1 - noise / total variance), the regression loss and the
+    target scale.
     """
-    net = QNet(tuple(cfg.q_hidden))
+    net = q_net_of(cfg)
+    if cfg.q_ensemble == 1:
+        q, best_step, losses = _fit_member(data, key, cfg, hp)
+    else:
+        q, best_step, losses = jax.vmap(lambda k: _fit_member(data, k, cfg, hp))(
+            jax.random.split(key, cfg.q_ensemble))
+        best_step, losses = jnp.mean(best_step), jnp.mean(losses, axis=0)
+    pred = net.apply(q, data.obs, data.action, data.feat)
     y = data.target
     w_train = data.weight * (1.0 - data.heldout)
     w_held = data.weight * data.heldout
+    w_fit = w_train * (1.0 - _validation_mask(data, cfg))
+    m = data.returns.shape[1]
+    noise = jnp.var(data.returns, axis=1, ddof=1) / m if m > 1 else jnp.zeros_like(y)
+    mu_h = jnp.sum(w_held * y) / jnp.maximum(w_held.sum(), 1e-12)
+    sst_h = jnp.sum(w_held * jnp.square(y - mu_h))
+    y_mean, y_std = _wmoments(y, w_fit)
+    metrics = dict(
+        q_r2_heldout=r_squared(pred, y, w_held),
+        q_r2_train=r_squared(pred, y, w_fit),
+        q_best_step=best_step,
+        q_r2_ceiling_heldout=1.0 - jnp.sum(w_held * noise) / jnp.maximum(sst_h, 1e-12),
+        q_loss_final=jnp.mean(losses[-max(1, cfg.q_steps // 20):]),
+        q_target_mean=y_mean,
+        q_target_std=y_std,
+        q_mc_noise_std=jnp.sqrt(jnp.sum(data.weight * noise) / jnp.maximum(data.weight.sum(), 1)),
+    )
+    return q, metrics
+
+
+def _validation_mask(data: RegressionSet, cfg: MCQConfig) -> jax.Array:
+    """[N] 1.0 on the validation states: the block of state ids just below the held-out ones
+    (ids are shuffled), ``validation_fraction`` of the states; all 0 without early stopping."""
+    if cfg.validation_fraction <= 0:
+        return jnp.zeros_like(data.heldout)
+    n_val = max(1, int(round(cfg.num_states * cfg.validation_fraction)))
+    first_held = jnp.min(jnp.where(data.heldout > 0, data.state_id, cfg.num_states))
+    return ((data.state_id >= first_held - n_val) & (data.state_id < first_held)).astype(
+        jnp.float32)
+
+
+def _fit_member(data: RegressionSet, key: jax.Array, cfg: MCQConfig, hp: MCQHParams):
+    """One member of Q_omega: (QParams, the Adam step kept, the training losses)."""
+    net = QNet(tuple(cfg.q_hidden))
+    y = data.target
+    w_train = data.weight * (1.0 - data.heldout)
+    early = cfg.validation_fraction > 0
+    is_val = _validation_mask(data, cfg)
+    w_val, w_fit = w_train * is_val, w_train * (1.0 - is_val)
     x = net.features(data.obs, data.action, data.feat)
-    x_mean, x_std = _wmoments(x, w_train)
+    x_mean, x_std = _wmoments(x, w_fit)
     x_std = jnp.maximum(x_std, 1e-6 + 1e-3 * jnp.mean(x_std))
-    y_mean, y_std = _wmoments(y, w_train)
+    y_mean, y_std = _wmoments(y, w_fit)
     y_std = jnp.maximum(y_std, 1e-6 + 1e-3 * jnp.abs(y_mean))
     k_init, k_train = jax.random.split(key)
     params = net.module.init(k_init, x[:1])
     q0 = QParams(params, x_mean, x_std, y_mean, y_std)
     opt = optax.adamw(hp.q_lr, weight_decay=hp.q_weight_decay)
-    p = w_train / jnp.maximum(w_train.sum(), 1.0)
+    p = w_fit / jnp.maximum(w_fit.sum(), 1.0)
 
     def loss(net_params, idx):
         pred = net.apply(q0._replace(net=net_params), data.obs[idx], data.action[idx],
@@ -408,24 +490,33 @@ def fit_q(data: RegressionSet, key: jax.Array, cfg: MCQConfig, hp: MCQHParams = 
         upd, s = opt.update(g, s, net_params)
         return (optax.apply_updates(net_params, upd), s), l
 
-    (params, _), losses = jax.lax.scan(body, (params, opt.init(params)),
-                                       jax.random.split(k_train, cfg.q_steps))
-    q = q0._replace(net=params)
-    pred = net.apply(q, data.obs, data.action, data.feat)
-    m = data.returns.shape[1]
-    noise = jnp.var(data.returns, axis=1, ddof=1) / m if m > 1 else jnp.zeros_like(y)
-    mu_h = jnp.sum(w_held * y) / jnp.maximum(w_held.sum(), 1e-12)
-    sst_h = jnp.sum(w_held * jnp.square(y - mu_h))
-    metrics = dict(
-        q_r2_heldout=r_squared(pred, y, w_held),
-        q_r2_train=r_squared(pred, y, w_train),
-        q_r2_ceiling_heldout=1.0 - jnp.sum(w_held * noise) / jnp.maximum(sst_h, 1e-12),
-        q_loss_final=jnp.mean(losses[-max(1, cfg.q_steps // 20):]),
-        q_target_mean=y_mean,
-        q_target_std=y_std,
-        q_mc_noise_std=jnp.sqrt(jnp.sum(data.weight * noise) / jnp.maximum(data.weight.sum(), 1)),
-    )
-    return q, metrics
+    def val_loss(net_params):
+        pred = net.apply(q0._replace(net=net_params), data.obs, data.action, data.feat)
+        return jnp.sum(w_val * jnp.square(pred - y)) / jnp.maximum(w_val.sum(), 1e-12)
+
+    keys = jax.random.split(k_train, cfg.q_steps)
+    if early:
+        # Early stopping: blocks of eval_every Adam steps; keep the parameters of the block end
+        # with the lowest validation loss (the initial ones count as step 0).
+        n_blocks = cfg.q_steps // cfg.eval_every
+        blocks = keys[:n_blocks * cfg.eval_every].reshape(n_blocks, cfg.eval_every, -1)
+
+        def block(carry, ks):
+            (net_params, s), best, best_loss, best_step, i = carry
+            (net_params, s), ls = jax.lax.scan(body, (net_params, s), ks)
+            v = val_loss(net_params)
+            better = v < best_loss
+            best = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), net_params, best)
+            return ((net_params, s), best, jnp.where(better, v, best_loss),
+                    jnp.where(better, (i + 1) * cfg.eval_every, best_step), i + 1), ls
+
+        init = ((params, opt.init(params)), params, val_loss(params), jnp.int32(0), jnp.int32(0))
+        (_, params, _, best_step, _), losses = jax.lax.scan(block, init, blocks)
+        losses = losses.reshape(-1)
+    else:
+        (params, _), losses = jax.lax.scan(body, (params, opt.init(params)), keys)
+        best_step = jnp.int32(cfg.q_steps)
+    return q0._replace(net=params), best_step, losses
 
 
 def fidelity_check(env, policy_fn: PolicyFn, policy_params, demos: Demos, traj: jax.Array,

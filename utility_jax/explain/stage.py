@@ -44,12 +44,12 @@ from utility_jax.explain.irl import (
 from utility_jax.explain.mc_q import (
     MCQConfig,
     MCQHParams,
-    QNet,
     QParams,
     build_regression_set,
     fidelity_check,
     fit_q,
     q_features,
+    q_net_of,
 )
 from utility_jax.explain.misleading import (
     MisleadingConfig,
@@ -160,11 +160,14 @@ def explanation_template(env, cfg: ExplainConfig) -> Explanation:
     f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)
     i32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.int32)
     key = jax.random.PRNGKey(0)
-    q_net = QNet(tuple(cfg.mc.q_hidden))
+    q_net = q_net_of(cfg.mc)
     reward = RewardParams(jax.eval_shape(irl.net.init, key, f32(1, O), f32(1, A)), f32(O), f32(O))
     actor = jax.eval_shape(irl.sac.nets.actor.init, key, f32(1, O))
     q = QParams(jax.eval_shape(q_net.module.init, key, f32(1, O + A + E)), f32(O + A + E),
                 f32(O + A + E), f32(), f32())
+    if q_net.ensemble > 1:  # a leading member axis on every leaf
+        n = q_net.ensemble
+        q = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct((n,) + x.shape, x.dtype), q)
     pairs = MisleadingPairs(level=f32(K), index=i32(K), traj=i32(K), step=i32(K), obs=f32(K, O),
                             action=f32(K, A), best_action=f32(K, A), q_action=f32(K),
                             q_best=f32(K), ok=f32(K))
@@ -224,7 +227,7 @@ def explain_preset(name: str) -> ExplainConfig:
             irl=IRLConfig(sac=sac, reward_hidden=(16,), policy_episodes=4),
             mc=MCQConfig(num_states=16, demo_state_fraction=0.5, policy_actions=1,
                          uniform_actions=2, num_rollouts=2, rollout_episodes=2, q_hidden=(16, 16),
-                         q_steps=50, q_batch=32),
+                         q_steps=50, q_batch=32, eval_every=10, q_ensemble=2),
             misleading=MisleadingConfig(top_k=4, policy_candidates=2, uniform_candidates=4,
                                         ascent_starts=1, ascent_steps=2),
             progress=False)
@@ -364,7 +367,7 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
          f"(noise ceiling {_fmt(q_metrics, 'q_r2_ceiling_heldout', '.3f')})", cfg.progress)
 
     t = time.perf_counter()
-    q_net = QNet(tuple(cfg.mc.q_hidden))
+    q_net = q_net_of(cfg.mc)
 
     def low_level(qp, a, d: Demos, ph: Demos, k, h_mis, h_cost):
         m_demos = d.num_trajectories
