@@ -44,6 +44,7 @@ from utility_jax.explain import explain_preset
 from utility_jax.explain.demos import (
     collect_demos,
     flatten_pairs,
+    mode_and_sample_episodes,
     sac_policy_fn,
     take_trajectories,
 )
@@ -97,14 +98,9 @@ def main(argv=None) -> dict:
     demos = jax.jit(lambda k: collect_demos(env, agent, k, cfg.num_demos))(k_demo)
     T = int(demos.obs.shape[-2])
     E, R, M_d = cfg.irl.sac.eval_episodes, cfg.mc.rollout_episodes, cfg.num_demos
-    is_mode = jnp.arange(E + R + M_d) < E
-
-    def pi_hat_episodes(k):
-        def policy(o, kk):
-            return jnp.where(is_mode[:, None], pf_mode(actor, o, kk), pf(actor, o, kk))
-        return collect_demos(env, policy, k, E + R + M_d, T, keep_states=True)
-
-    ph = jax.jit(pi_hat_episodes)(k_eval)
+    # The stage's one pi_hat rollout program (explain/stage.py): E mode, then R + m sampled.
+    ph = jax.jit(lambda k: mode_and_sample_episodes(env, pf, pf_mode, actor, k, E, R + M_d, T))(
+        k_eval)
     ph_mc = take_trajectories(ph, E, E + R)
     print(f"[fidelity] demos and pi_hat episodes: {time.perf_counter() - t0:.0f}s", flush=True)
 

@@ -108,6 +108,20 @@ def collect_demos(env, policy: Policy, key: jax.Array, num_trajectories: int,
     return Demos(**out)
 
 
+def mode_and_sample_episodes(env, policy_fn: PolicyFn, mode_fn: PolicyFn, params: Any,
+                             key: jax.Array, num_mode: int, num_sample: int,
+                             length: int | None = None) -> Demos:
+    """``num_mode`` episodes of ``mode_fn`` (e.g. a policy's deterministic mode) followed by
+    ``num_sample`` of ``policy_fn`` (its samples), with snapshots, in one rollout program: one
+    env-step program to compile instead of one per kind of episode."""
+    is_mode = jnp.arange(num_mode + num_sample) < num_mode
+
+    def policy(obs, k):
+        return jnp.where(is_mode[:, None], mode_fn(params, obs, k), policy_fn(params, obs, k))
+
+    return collect_demos(env, policy, key, num_mode + num_sample, length, keep_states=True)
+
+
 def take_trajectories(demos: Demos, start: int, stop: int) -> Demos:
     """Trajectories ``start:stop`` of ``demos`` (every field, snapshots included)."""
     return jax.tree_util.tree_map(lambda x: x[start:stop], demos)

@@ -30,6 +30,7 @@ from utility_jax.explain.demos import (
     PolicyFn,
     collect_demos,
     flatten_pairs,
+    mode_and_sample_episodes,
     take_trajectories,
 )
 from utility_jax.explain.irl import (
@@ -335,12 +336,9 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
     pf_mode = irl.policy_fn(deterministic=True)
     T = int(demos.obs.shape[-2])
     E, R, M_d = cfg.irl.sac.eval_episodes, cfg.mc.rollout_episodes, cfg.num_demos
-    is_mode = jnp.arange(E + R + M_d) < E
 
     def pi_hat_episodes(a, k):
-        def policy(o, kk):
-            return jnp.where(is_mode[:, None], pf_mode(a, o, kk), pf(a, o, kk))
-        return collect_demos(env, policy, k, E + R + M_d, T, keep_states=True)
+        return mode_and_sample_episodes(env, pf, pf_mode, a, k, E, R + M_d, T)
 
     t = time.perf_counter()
     ph = jax.block_until_ready(sm(pi_hat_episodes, 0, 0)(actor, k_eval))
