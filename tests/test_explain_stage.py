@@ -62,3 +62,15 @@ def test_run_explanation_on_point_mass_writes_the_report(tmp_path):
     assert back.metrics["agent_return"] == ex.metrics["agent_return"]
     np.testing.assert_array_equal(np.asarray(back.cost_params.centers),
                                   np.asarray(ex.cost_params.centers))
+
+
+def test_saved_q_ensemble_reads_the_members_an_explanation_was_written_with(tmp_path):
+    from utility_jax.explain.stage import saved_q_ensemble
+
+    assert saved_q_ensemble(tmp_path) is None  # nothing saved
+    doc = {"config": {"explain": {"mc": {"q_hidden": [16, 16]}}}}
+    (tmp_path / "explanation.json").write_text(json.dumps(doc))
+    assert saved_q_ensemble(tmp_path) == 1  # written before Q_omega had members
+    doc["config"]["explain"]["mc"]["q_ensemble"] = 5
+    (tmp_path / "explanation.json").write_text(json.dumps(doc))
+    assert saved_q_ensemble(tmp_path) == 5

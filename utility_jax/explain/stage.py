@@ -197,8 +197,22 @@ def load_explanation(out_dir, env, cfg: ExplainConfig) -> Explanation:
     if path is None:
         raise CheckpointError(f"no saved explanation under {out_dir}/{STATE_DIR}: run the "
                               "explanation stage first")
+    members = saved_q_ensemble(out_dir)
+    if members is not None and members != cfg.mc.q_ensemble:
+        cfg = dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, q_ensemble=members))
     ex = restore_checkpoint(path, explanation_template(env, cfg))
     return ex.replace(metrics=read_meta(path).get("metrics", {}))
+
+
+def saved_q_ensemble(out_dir) -> int | None:
+    """The number of Q_omega members of the explanation saved in ``out_dir`` (from its
+    explanation.json; 1 for explanations written before the ensemble existed), or None when
+    there is no readable explanation.json."""
+    try:
+        mc = json.loads((Path(out_dir) / "explanation.json").read_text())["config"]["explain"]["mc"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return int(mc.get("q_ensemble", 1))
 
 
 def explain_preset(name: str) -> ExplainConfig:
