@@ -153,9 +153,8 @@ def cell_text(v: dict, *, is_agent: bool = False) -> str:
         return txt
     va = s["vs_agent"]
     txt += f"<br>{va['mean_diff']:+.1f} [{va['ci'][0]:+.1f}, {va['ci'][1]:+.1f}] vs agent"
-    a_mean, a_std = s["vs_agent"]["reference_mean"], float(np.std(v["agent"], ddof=1)) \
-        if len(v["agent"]) > 1 else 0.0
-    if va["rel_pct"] is not None and abs(a_mean) > a_std:
+    a_std = float(np.std(v["agent"], ddof=1)) if len(v["agent"]) > 1 else 0.0
+    if va["rel_pct"] is not None and abs(va["reference_mean"]) > a_std:
         txt += f" ({va['rel_pct']:+.0f}%)"
     vc = s["vs_continued"]
     if vc is not None and v.get("continued") != v["final"]:
