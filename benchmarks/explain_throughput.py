@@ -168,6 +168,9 @@ def main(argv=None) -> dict:
                    help="override the preset's behaviour-cloning warm start of pi_hat (steps)")
     p.add_argument("--irl-iterations", type=int, default=None,
                    help="override the preset's number of ML-IRL iterations (SAC chunks)")
+    p.add_argument("--compile-workers", type=int, default=None,
+                   help="threads compiling the stage's programs ahead of time (default: one per "
+                        "core, at most 8; 0: one after the other, as before session 9)")
     p.add_argument("--out", type=Path, default=Path("results/bench/explain_throughput.json"))
     args = p.parse_args(argv)
 
@@ -208,13 +211,17 @@ def main(argv=None) -> dict:
 
     # (b) the explanation stage, compile included
     cfg = explain_preset("tiny" if args.tiny else "gpu")
-    cfg = dataclasses.replace(cfg, num_demos=args.num_demos, progress=True)
+    cfg = dataclasses.replace(cfg, num_demos=args.num_demos, progress=True,
+                              compile_workers=args.compile_workers)
     if args.bc_steps is not None:
         cfg = dataclasses.replace(cfg, irl=dataclasses.replace(cfg.irl, bc_steps=args.bc_steps))
     if args.irl_iterations is not None:
         cfg = dataclasses.replace(cfg, irl=cfg.irl.with_iterations(args.irl_iterations))
     res["bc_steps"] = cfg.irl.bc_steps
     res["irl_iterations"] = cfg.irl.sac.num_chunks
+    from utility_jax.aot import default_workers
+
+    res["compile_workers"] = default_workers() if cfg.compile_workers is None else cfg.compile_workers
     out_dir = args.out.parent / (args.out.stem + "_report")
     from utility_jax.envs import TraceCounter
 

@@ -30,6 +30,8 @@ def test_run_explanation_on_point_mass_writes_the_report(tmp_path):
     # Five env-step programs: demonstrations, pi_hat's warm-up and train steps, the pi_hat
     # episodes, the Monte-Carlo rollouts (docs/explain.md, "Compile cost").
     assert env.step_traces == 5, env.step_sites
+    # Every program ran as compiled ahead of time (utility_jax.aot): no recompile.
+    assert ex.metrics["aot_fallbacks"] == 0
 
     doc = json.loads((tmp_path / "explanation.json").read_text())
     assert doc["task"] == "point_mass" and doc["top_k"] == 4 and len(doc["pairs"]) == 4

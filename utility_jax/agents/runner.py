@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from tqdm.auto import tqdm
 
 from utility_jax.agents.sac import SACHParams
+from utility_jax.aot import AheadOfTime
 from utility_jax.agents.train import SAC, TrainState, sweep_hparams
 from utility_jax.checkpoint import latest_checkpoint, read_meta, restore_checkpoint, save_checkpoint
 from utility_jax.report.metrics import append_jsonl, truncate_jsonl
@@ -110,6 +111,10 @@ def run_chunks(
         hps, context = shard_seeds(hps, mesh), shard_seeds(context, mesh, seeds=seeds)
 
     t0 = time.perf_counter()
+    # Ahead of time (utility_jax.aot): the chunk is traced on the state's shapes and compiles in
+    # a thread while init compiles and runs (init's warm-up rollouts are an env-step program of
+    # their own); the same executables jit would build, so the same results.
+    aot = AheadOfTime(2) if mesh is None and hasattr(chunk, "trace") else None
     latest = latest_checkpoint(ckpt_dir)
     if latest is not None:
         meta = read_meta(latest)
@@ -122,10 +127,20 @@ def run_chunks(
 
         # Placed templates let orbax restore a checkpoint saved on another number of devices.
         template = placed_like(jax.eval_shape(init, keys, hps, context), mesh)
-        ts = restore_checkpoint(latest, template)
         done = int(meta["chunks_done"])
+        if aot is not None and done < (num_chunks if stop_after_chunks is None
+                                       else min(num_chunks, stop_after_chunks)):
+            chunk = aot.submit(chunk, template, hps, context, name=f"{desc} chunk")
+        ts = restore_checkpoint(latest, template)
         truncate_jsonl(metrics_path, lambda r: r.get("chunk", 0) < done)
     else:
+        if aot is not None:
+            if hasattr(init, "trace"):
+                init = aot.submit(init, keys, hps, context, name=f"{desc} init")
+                shapes = init.out_info
+            else:
+                shapes = jax.eval_shape(init, keys, hps, context)
+            chunk = aot.submit(chunk, shapes, hps, context, name=f"{desc} chunk")
         ts = init(keys, hps, context)
         done = 0
         metrics_path.unlink(missing_ok=True)
@@ -160,4 +175,7 @@ def run_chunks(
     bar.close()
     timing = {"init_s": t_init, "first_chunk_s": t_first,
               "loop_s": time.perf_counter() - t_loop, "chunks_run": last - done}
+    if aot is not None:
+        aot.close()
+        timing["aot_fallbacks"] = aot.fallbacks
     return ts, records, timing

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from utility_jax.agents.sac import SACNets
+from utility_jax.aot import AheadOfTime, Program
 from utility_jax.explain import report
 from utility_jax.explain.cost import CostConfig, CostHParams, CostParams, cost_return, make_cost
 from utility_jax.explain.demos import (
@@ -80,6 +81,10 @@ class ExplainConfig:
     paired), reported as ``fidelity_*`` metrics and per pair in explanation.json."""
     viewer: bool = True
     """Write ``demo_viewer.html`` (Brax/MJX tasks only)."""
+    compile_workers: int | None = None
+    """Threads that compile the stage's programs ahead of time, overlapping their XLA compiles
+    (``utility_jax.aot``): None = one per CPU core (at most 8); 0 = each program compiled in
+    the main thread before the next is traced. The results do not depend on it."""
     progress: bool = True
     """Print one line per 10% of the ML-IRL iterations."""
 
@@ -298,7 +303,11 @@ def _fmt(recs: list[dict], name: str, spec: str = ".2f") -> str:
 def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs: list,
              keys: jax.Array, hp: ExplainHParams, batched: bool) -> list[Explanation]:
     """The stage for S seeds (the leading axis of ``actors`` and ``keys``): every numerical step
-    is one jitted program for all seeds (``_seed_map``), then one report per seed."""
+    is one jitted program for all seeds (``_seed_map``), then one report per seed.
+
+    All programs are traced first, each on the previous one's output shapes, and compiled in
+    background threads (``utility_jax.aot``), so that their XLA compiles overlap; then they run
+    in order."""
     cfg.validate()
     S = len(out_dirs)
     outs = [Path(o) for o in out_dirs]
@@ -310,76 +319,50 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
     times: dict[str, float] = {}
     t_all = time.perf_counter()
 
-    # ---- demonstrations ----------------------------------------------------------------------
+    # ---- the stage's programs, traced now and compiled ahead of time -------------------------
     t = time.perf_counter()
-    demos: Demos = jax.block_until_ready(sm(
-        lambda a, k: collect_demos(env, lambda o, kk: policy_fn(a, o, kk), k, cfg.num_demos),
-        0, 0)(actors, k_demo))
-    times["time_demos_s"] = time.perf_counter() - t
-    demo_returns = _per_seed({"r": jnp.sum(demos.dense_reward * demos.valid, axis=-1).mean(-1)}, S)
-    _log(f"{cfg.num_demos} demonstrations, mean return {_fmt(demo_returns, 'r')}", cfg.progress)
+    aot = AheadOfTime(cfg.compile_workers)
 
-    # ---- high level: ML-IRL ------------------------------------------------------------------
-    t = time.perf_counter()
+    def ahead(name: str, f: Callable, in_axes: tuple, *args, donate: tuple = ()) -> Program:
+        fn = jax.jit(_seed_map(f, in_axes, batched), donate_argnums=donate)
+        return aot.submit(fn, *args, name=name)
+
     irl = MLIRL(cfg.irl, env)
-    st = sm(irl.init, 0, 0, None)(k_irl, demos, hp.irl)
-    step = jax.jit(_seed_map(irl.iteration, (0, 0, None), batched), donate_argnums=(0,))
-    histories: list[list[dict]] = [[] for _ in range(S)]
-    n_it = irl.num_iterations
-    with contextlib.ExitStack() as stack:
-        files = [stack.enter_context((o / "irl_metrics.jsonl").open("w")) for o in outs]
-        for i in range(n_it):
-            st, m = step(st, demos, hp.irl)
-            recs = _per_seed(m, S)
-            for f, hist, rec in zip(files, histories, recs, strict=True):
-                hist.append(rec)
-                f.write(json.dumps(rec) + "\n")
-            if cfg.progress and (i + 1) % max(1, n_it // 10) == 0:
-                _log(f"ML-IRL {i + 1}/{n_it}: stochastic pi_hat return "
-                     f"{_fmt(recs, 'pi_hat_return_stochastic')}, "
-                     f"J {_fmt(recs, 'irl_objective', '.3f')}, {time.perf_counter() - t:.0f}s", True)
-    scale = sm(irl.reward_scale, 0, 0)(st, demos)
-    actor = st.sac.params.actor
-    times["time_irl_s"] = time.perf_counter() - t
-
-    # ---- pi_hat episodes: one program for every later use of fresh pi_hat episodes -----------
-    # E deterministic episodes (imitation: pi_hat's return), R stochastic ones with snapshots
-    # (the regression set's non-demo states), m stochastic ones (J_c of pi_hat, the budget
-    # reference): one env-step program to compile instead of three.
     pf = irl.policy_fn()
     pf_mode = irl.policy_fn(deterministic=True)
-    T = int(demos.obs.shape[-2])
+    q_net = q_net_of(cfg.mc)
     E, R, M_d = cfg.irl.sac.eval_episodes, cfg.mc.rollout_episodes, cfg.num_demos
 
-    def pi_hat_episodes(a, k):
-        return mode_and_sample_episodes(env, pf, pf_mode, a, k, E, R + M_d, T)
+    p_demos = ahead("demonstrations", lambda a, k: collect_demos(
+        env, lambda o, kk: policy_fn(a, o, kk), k, cfg.num_demos), (0, 0), actors, k_demo)
+    demos_ = p_demos.out_info
+    T = int(demos_.obs.shape[-2])
+    p_init = ahead("irl_init", irl.init, (0, 0, None), k_irl, demos_, hp.irl)
+    st_ = p_init.out_info
+    p_iter = ahead("irl_iteration", irl.iteration, (0, 0, None), st_, demos_, hp.irl,
+                   donate=(0,))
+    p_scale = ahead("reward_scale", irl.reward_scale, (0, 0), st_, demos_)
+    actor_ = st_.sac.params.actor
 
-    t = time.perf_counter()
-    ph = jax.block_until_ready(sm(pi_hat_episodes, 0, 0)(actor, k_eval))
-    take = lambda lo, hi: sm(lambda e: take_trajectories(e, lo, hi), 0)(ph)
-    ph_eval, ph_mc, ph_cost = take(0, E), take(E, E + R), take(E + R, E + R + M_d)
-    imitation = _per_seed(sm(lambda s_, d, e: irl.imitation_metrics(
-        s_, d, eval_returns=e.returns()), 0, 0, 0)(st, demos, ph_eval), S)
-    times["time_pi_hat_episodes_s"] = time.perf_counter() - t
-    _log(f"imitation: agent {_fmt(imitation, 'agent_return')}, pi_hat "
-         f"{_fmt(imitation, 'pi_hat_return')}, log-lik {_fmt(imitation, 'log_likelihood', '.3f')}, "
-         f"action error {_fmt(imitation, 'action_error', '.3f')}", cfg.progress)
+    # pi_hat episodes, one program for every later use of fresh pi_hat episodes: E
+    # deterministic ones (imitation: pi_hat's return), R stochastic ones with snapshots (the
+    # regression set's non-demo states), m stochastic ones (J_c of pi_hat, the budget
+    # reference): one env-step program to compile instead of three.
+    p_ph = ahead("pi_hat_episodes", lambda a, k: mode_and_sample_episodes(
+        env, pf, pf_mode, a, k, E, R + M_d, T), (0, 0), actor_, k_eval)
 
-    # ---- low level: Monte-Carlo Q, regression, misleading level ------------------------------
-    t = time.perf_counter()
-    data = jax.block_until_ready(sm(
-        lambda p, d, k, e: build_regression_set(env, pf, p, d, k, cfg.mc, pol=e), 0, 0, 0, 0)(
-            actor, demos, k_mc, ph_mc))
-    times["time_mc_rollouts_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    q_params, q_metrics = sm(lambda d, k, h: fit_q(d, k, cfg.mc, h), 0, 0, None)(data, k_q, hp.mc)
-    q_metrics = _per_seed(q_metrics, S)
-    times["time_q_fit_s"] = time.perf_counter() - t
-    _log(f"Q_omega: held-out R^2 {_fmt(q_metrics, 'q_r2_heldout', '.3f')} "
-         f"(noise ceiling {_fmt(q_metrics, 'q_r2_ceiling_heldout', '.3f')})", cfg.progress)
+    def imitation_and_split(s_, d, ph):
+        ph_eval = take_trajectories(ph, 0, E)
+        imitation = irl.imitation_metrics(s_, d, eval_returns=ph_eval.returns())
+        return imitation, take_trajectories(ph, E, E + R), take_trajectories(ph, E + R, E + R + M_d)
 
-    t = time.perf_counter()
-    q_net = q_net_of(cfg.mc)
+    p_imit = ahead("imitation", imitation_and_split, (0, 0, 0), st_, demos_, p_ph.out_info)
+    _, ph_mc_, ph_cost_ = p_imit.out_info
+    p_mc = ahead("mc_rollouts", lambda p, d, k, e: build_regression_set(
+        env, pf, p, d, k, cfg.mc, pol=e), (0, 0, 0, 0), actor_, demos_, k_mc, ph_mc_)
+    p_q = ahead("q_fit", lambda d, k, h: fit_q(d, k, cfg.mc, h), (0, 0, None),
+                p_mc.out_info, k_q, hp.mc)
+    q_params_ = p_q.out_info[0]
 
     def low_level(qp, a, d: Demos, ph: Demos, k, h_mis, h_cost):
         m_demos = d.num_trajectories
@@ -407,18 +390,79 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
                                                   cfg.mc.discount, ph.valid)
         return pairs, cost, level, stats
 
-    pairs, cost, level, low = sm(low_level, 0, 0, 0, 0, 0, None, None)(
-        q_params, actor, demos, ph_cost, k_mis, hp.misleading, hp.cost)
+    p_low = ahead("misleading", low_level, (0, 0, 0, 0, 0, None, None), q_params_, actor_,
+                  demos_, ph_cost_, k_mis, hp.misleading, hp.cost)
+    pairs_ = p_low.out_info[0]
+    p_fid = None
+    if cfg.fidelity_rollouts > 0:
+        p_fid = ahead("fidelity", lambda a, d, p, k: fidelity_check(
+            env, pf, a, d, p.traj, p.step, p.action, p.best_action, p.ok, k,
+            cfg.fidelity_rollouts, cfg.mc.discount, cfg.mc.reward, cfg.mc.rollout_batch),
+            (0, 0, 0, 0), actor_, demos_, pairs_, k_fid)
+    p_rhat = ahead("r_hat_scaled", lambda rp, sc, d: sc.scale * apply_reward(
+        irl.net, rp, d.obs, d.action) + sc.shift, (0, 0, 0), st_.reward_params,
+        p_scale.out_info, demos_)
+    times["time_trace_s"] = time.perf_counter() - t
+
+    # ---- demonstrations ----------------------------------------------------------------------
+    t = time.perf_counter()
+    demos: Demos = jax.block_until_ready(p_demos(actors, k_demo))
+    times["time_demos_s"] = time.perf_counter() - t
+    demo_returns = _per_seed({"r": jnp.sum(demos.dense_reward * demos.valid, axis=-1).mean(-1)}, S)
+    _log(f"{cfg.num_demos} demonstrations, mean return {_fmt(demo_returns, 'r')}", cfg.progress)
+
+    # ---- high level: ML-IRL ------------------------------------------------------------------
+    t = time.perf_counter()
+    st = p_init(k_irl, demos, hp.irl)
+    histories: list[list[dict]] = [[] for _ in range(S)]
+    n_it = irl.num_iterations
+    with contextlib.ExitStack() as stack:
+        files = [stack.enter_context((o / "irl_metrics.jsonl").open("w")) for o in outs]
+        for i in range(n_it):
+            st, m = p_iter(st, demos, hp.irl)
+            recs = _per_seed(m, S)
+            for f, hist, rec in zip(files, histories, recs, strict=True):
+                hist.append(rec)
+                f.write(json.dumps(rec) + "\n")
+            if cfg.progress and (i + 1) % max(1, n_it // 10) == 0:
+                _log(f"ML-IRL {i + 1}/{n_it}: stochastic pi_hat return "
+                     f"{_fmt(recs, 'pi_hat_return_stochastic')}, "
+                     f"J {_fmt(recs, 'irl_objective', '.3f')}, {time.perf_counter() - t:.0f}s", True)
+    scale = p_scale(st, demos)
+    actor = st.sac.params.actor
+    times["time_irl_s"] = time.perf_counter() - t
+
+    # ---- pi_hat episodes ---------------------------------------------------------------------
+    t = time.perf_counter()
+    ph = jax.block_until_ready(p_ph(actor, k_eval))
+    imitation, ph_mc, ph_cost = p_imit(st, demos, ph)
+    imitation = _per_seed(imitation, S)
+    times["time_pi_hat_episodes_s"] = time.perf_counter() - t
+    _log(f"imitation: agent {_fmt(imitation, 'agent_return')}, pi_hat "
+         f"{_fmt(imitation, 'pi_hat_return')}, log-lik {_fmt(imitation, 'log_likelihood', '.3f')}, "
+         f"action error {_fmt(imitation, 'action_error', '.3f')}", cfg.progress)
+
+    # ---- low level: Monte-Carlo Q, regression, misleading level ------------------------------
+    t = time.perf_counter()
+    data = jax.block_until_ready(p_mc(actor, demos, k_mc, ph_mc))
+    times["time_mc_rollouts_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    q_params, q_metrics = p_q(data, k_q, hp.mc)
+    q_metrics = _per_seed(q_metrics, S)
+    times["time_q_fit_s"] = time.perf_counter() - t
+    _log(f"Q_omega: held-out R^2 {_fmt(q_metrics, 'q_r2_heldout', '.3f')} "
+         f"(noise ceiling {_fmt(q_metrics, 'q_r2_ceiling_heldout', '.3f')})", cfg.progress)
+
+    t = time.perf_counter()
+    pairs, cost, level, low = p_low(q_params, actor, demos, ph_cost, k_mis, hp.misleading,
+                                    hp.cost)
     low_metrics = _per_seed(low, S)
     times["time_misleading_s"] = time.perf_counter() - t
 
     fid_pairs: list[dict | None] = [None] * S
-    if cfg.fidelity_rollouts > 0:
+    if p_fid is not None:
         t = time.perf_counter()
-        fid = sm(lambda a, d, p, k: fidelity_check(
-            env, pf, a, d, p.traj, p.step, p.action, p.best_action, p.ok, k,
-            cfg.fidelity_rollouts, cfg.mc.discount, cfg.mc.reward, cfg.mc.rollout_batch),
-            0, 0, 0, 0)(actor, demos, pairs, k_fid)
+        fid = p_fid(actor, demos, pairs, k_fid)
         per_pair = jax.device_get({k: fid.pop(k) for k in ("q_mc_action", "q_mc_best")})
         fid_pairs = [_seed(per_pair, i) for i in range(S)]
         for lm, fm in zip(low_metrics, _per_seed(fid, S), strict=True):
@@ -427,8 +471,8 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
 
     # ---- report ------------------------------------------------------------------------------
     t = time.perf_counter()
-    r_hat_scaled = sm(lambda rp, sc, d: sc.scale * apply_reward(irl.net, rp, d.obs, d.action)
-                      + sc.shift, 0, 0, 0)(st.reward_params, scale, demos)
+    r_hat_scaled = p_rhat(st.reward_params, scale, demos)
+    aot.close()
     batch = Explanation(reward_params=st.reward_params, reward_scale=scale, actor_params=actor,
                         q_params=q_params, pairs=pairs, cost_params=cost, level=level,
                         reward_net=irl.net, sac_nets=irl.sac.nets, q_net=q_net)
@@ -453,6 +497,7 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
     for i, (out, ex, metrics) in enumerate(zip(outs, exs, all_metrics, strict=True)):
         metrics.update(times)
         metrics["batched_seeds"] = S
+        metrics["aot_fallbacks"] = aot.fallbacks
         report.write_explanation_json(
             out / "explanation.json", task=str(getattr(env, "task", "?")), pairs=ex.pairs,
             demos=_seed(demos, i), r_hat_scaled=r_hat_scaled[i], metrics=metrics,

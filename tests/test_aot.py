@@ -1,0 +1,47 @@
+"""``utility_jax.aot``: programs compiled ahead of time, in threads, on a chain of output shapes."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from utility_jax.aot import AheadOfTime
+
+
+def _chain():
+    first = jax.jit(lambda x, k: {"y": jnp.sin(x) @ x.T + jax.random.normal(k, (4, 4)),
+                                  "n": jnp.asarray(2.0)})  # "n" is weakly typed
+    second = jax.jit(lambda d, s: jnp.tanh(d["y"] * d["n"]).sum(0) * s, donate_argnums=(0,))
+    return first, second
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_chain_compiled_ahead_equals_calling_jit_bit_for_bit(workers):
+    first, second = _chain()
+    x, k, s = jnp.arange(12.0).reshape(4, 3) / 7, jax.random.PRNGKey(3), jnp.float32(0.5)
+    with AheadOfTime(workers) as aot:
+        p1 = aot.submit(first, x, k, name="first")
+        # The second program is traced on the first one's output shapes, before it has run.
+        p2 = aot.submit(second, p1.out_info, s, name="second")
+        got = p2(p1(x, k), s)
+    want = second(first(x, k), s)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert aot.fallbacks == 0
+
+
+def test_a_call_with_other_argument_types_recompiles_and_is_counted():
+    first, _ = _chain()
+    x, k = jnp.ones((4, 3)), jax.random.PRNGKey(0)
+    with AheadOfTime(1) as aot:
+        p = aot.submit(first, x, k)
+        with pytest.warns(UserWarning, match="other argument types"):
+            out = p(jnp.ones((4, 3), jnp.float16), k)
+    assert aot.fallbacks == 1 and out["y"].shape == (4, 4)
+
+
+def test_a_compile_error_is_raised_at_the_call():
+    bad = jax.jit(lambda x: x @ x)  # (4, 3) @ (4, 3): fails while tracing, at submit
+    with AheadOfTime(1) as aot, pytest.raises(TypeError):
+        aot.submit(bad, jnp.ones((4, 3)))
