@@ -442,26 +442,33 @@ class Improver:
     def _middle(self, st: ImproveState, hp: ImproveHParams, ctx: ImproveContext):
         """The middle loop (lines 4-11): n_mid x (env step, inner updates, dual step).
 
-        Returns the state, the on-policy steps of the surrogate (n_mid x num_envs), the lambdas
-        used (lambda_0 .. lambda_{n_mid-1}), lambda after the last dual step, the inner SAC's
-        metrics and the J_c estimates."""
-        key, *ks = jax.random.split(st.key, 3 * self.cfg.n_mid + 2)
-        st = st._replace(key=key)
-        lam = st.lam
-        lams, steps, sac_m, jcs = [], [], [], []
-        for n_bar in range(self.cfg.n_mid):  # static, small (2): unrolled
-            lams.append(lam)
-            st, step, _ = self._env_step(st, ctx, ks[3 * n_bar])
-            steps.append(step)
-            st, m = self._inner(st, hp, ctx, lam, ks[3 * n_bar + 1])
-            sac_m.append(m)
+        Returns the state, the on-policy steps of the surrogate ([n_mid, num_envs] leaves), the
+        lambdas used ([n_mid]: lambda_0 .. lambda_{n_mid-1}), lambda after the last dual step,
+        the inner SAC's metrics ([n_mid] leaves) and the J_c estimates ([n_mid]; zeros when
+        unconstrained). A ``lax.scan`` over n_bar, not an unrolled loop: the env step is traced
+        and compiled once, not n_mid times."""
+        n_mid = self.cfg.n_mid
+        keys = jax.random.split(st.key, 3 * n_mid + 2)
+        st = st._replace(key=keys[0])
+        per_step = keys[1:1 + 3 * n_mid].reshape((n_mid, 3) + keys.shape[1:])
+
+        def body(carry, x):
+            st, lam = carry
+            n_bar, k = x
+            st, step, _ = self._env_step(st, ctx, k[0])
+            st, m = self._inner(st, hp, ctx, lam, k[1])
             if self.cfg.constrained:
                 # "mc": until a full episode has ended there is no estimate: g = 0, lambda stays.
-                jc = self.jc_hat(st, ks[3 * n_bar + 2]) if self.cfg.jc_estimator == "critic" \
+                jc = self.jc_hat(st, k[2]) if self.cfg.jc_estimator == "critic" \
                     else jnp.where(st.jc_mc_weight > 0, st.jc_mc, hp.budget)
-                lam = dual_step(lam, jc, hp.budget, dual_step_size(hp.dual_lr, n_bar, hp.dual_eta))
-                jcs.append(jc)
-        batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *steps)
+                new_lam = dual_step(lam, jc, hp.budget,
+                                    dual_step_size(hp.dual_lr, n_bar, hp.dual_eta))
+            else:
+                jc, new_lam = jnp.zeros(()), lam
+            return (st, new_lam), (lam, step, m, jc)
+
+        (st, lam), (lams, batch, sac_m, jcs) = jax.lax.scan(
+            body, (st, st.lam), (jnp.arange(n_mid), per_step))
         return st, batch, lams, lam, sac_m, jcs
 
     def _outer_gradient(self, st: ImproveState, hp: ImproveHParams, batch: SurrogateBatch,
@@ -493,7 +500,7 @@ class Improver:
     def iteration_with_gradient(self, st: ImproveState, hp: ImproveHParams, ctx: ImproveContext):
         """`iteration`, also returning the g_theta it ascended (zeros when theta is not learned)."""
         st, batch, lams, lam_last, sac_m, jcs = self._middle(st, hp, ctx)
-        lam_hat = jnp.mean(jnp.stack(lams))
+        lam_hat = jnp.mean(lams)
         g, kappa, k_num, k_den = self._outer_gradient(st, hp, batch, lam_last)
         if self.cfg.shaped:
             upd, theta_opt = injected_adam(hp.theta_lr).update(jax.tree_util.tree_map(jnp.negative, g),
@@ -504,11 +511,11 @@ class Improver:
             theta, theta_opt, g_norm = st.theta, st.theta_opt, jnp.zeros(())
         st = st._replace(theta=theta, theta_opt=theta_opt, lam=lam_hat, kappa_num=k_num,
                          kappa_den=k_den, iteration=st.iteration + 1)
-        metrics = jax.tree_util.tree_map(lambda *x: jnp.mean(jnp.stack(x)), *sac_m)
+        metrics = jax.tree_util.tree_map(jnp.mean, sac_m)
         shaped = self.shaped_reward(theta, batch.r, batch.r_hat)
         metrics.update({
             "lambda": lam_hat, "lambda_last": lam_last, "kappa": kappa, "theta_grad_norm": g_norm,
-            "jc_hat": jnp.mean(jnp.stack(jcs)) if jcs else jnp.zeros(()), "jc_mc": st.jc_mc,
+            "jc_hat": jnp.mean(jcs), "jc_mc": st.jc_mc,
             "cost_rate": jnp.mean(batch.cost), "shaping_minus_r": jnp.mean(shaped - batch.r),
             "train_return": jnp.mean(st.env_state.info["last_return"]),
         })
