@@ -20,8 +20,8 @@ import jax.numpy as jnp
 from tqdm.auto import tqdm
 
 from utility_jax.agents.sac import SACHParams
-from utility_jax.aot import AheadOfTime
 from utility_jax.agents.train import SAC, TrainState, sweep_hparams
+from utility_jax.aot import AheadOfTime
 from utility_jax.checkpoint import latest_checkpoint, read_meta, restore_checkpoint, save_checkpoint
 from utility_jax.report.metrics import append_jsonl, truncate_jsonl
 
