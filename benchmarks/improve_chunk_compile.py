@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import subprocess
 import time
 from pathlib import Path
 
@@ -37,6 +36,7 @@ def main(argv=None) -> dict:
         ImproveHParams,
         Improver,
     )
+    from utility_jax.report.metrics import git_commit
 
     env = make_env(args.task, delay=20, episode_length=100)
     n = args.n_mid
@@ -60,11 +60,7 @@ def main(argv=None) -> dict:
     compiled = lowered.compile()
     t_compile = time.perf_counter() - t
     _, m = compiled(st, hp, ctx)
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, check=False).stdout.strip()
-    except OSError:
-        commit = "?"
+    commit = git_commit()
     res = {"task": args.task, "n_mid": n, "commit": commit, "jax": jax.__version__,
            "backend": jax.default_backend(), "device": str(jax.devices()[0].device_kind),
            "machine": platform.processor() or platform.machine(),

@@ -45,3 +45,20 @@ def test_a_compile_error_is_raised_at_the_call():
     bad = jax.jit(lambda x: x @ x)  # (4, 3) @ (4, 3): fails while tracing, at submit
     with AheadOfTime(1) as aot, pytest.raises(TypeError):
         aot.submit(bad, jnp.ones((4, 3)))
+
+
+def test_an_error_inside_the_pool_drops_the_compiles_not_yet_started():
+    from concurrent.futures import CancelledError
+
+    def slow(x):  # a long program: its compile keeps the only worker busy
+        for i in range(300):
+            x = jnp.sin(x @ x.T + i)[:, :3]
+        return x
+
+    x = jnp.ones((4, 3))
+    with pytest.raises(RuntimeError, match="stop"), AheadOfTime(1) as aot:
+        aot.submit(jax.jit(slow), x)
+        last = aot.submit(jax.jit(lambda y: y + 1), x)
+        raise RuntimeError("stop")
+    with pytest.raises(CancelledError):
+        last.compiled()

@@ -105,13 +105,15 @@ class AheadOfTime:
         """Calls, over all programs, that had to recompile (see ``Program.fallbacks``)."""
         return sum(p.fallbacks for p in self.programs)
 
-    def close(self) -> None:
-        """Wait for the outstanding compiles and stop the threads."""
+    def close(self, cancel: bool = False) -> None:
+        """Wait for the outstanding compiles and stop the threads; ``cancel``: drop the compiles
+        not yet started (after an error or an interruption, so that exiting does not wait for
+        programs that will never run)."""
         if self._pool is not None:
-            self._pool.shutdown(wait=True)
+            self._pool.shutdown(wait=True, cancel_futures=cancel)
 
     def __enter__(self) -> "AheadOfTime":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        self.close(cancel=exc_type is not None)

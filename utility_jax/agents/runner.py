@@ -11,6 +11,7 @@ over the mesh's devices; without one everything lives on the default device, as 
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 from typing import Any
@@ -111,71 +112,73 @@ def run_chunks(
         hps, context = shard_seeds(hps, mesh), shard_seeds(context, mesh, seeds=seeds)
 
     t0 = time.perf_counter()
-    # Ahead of time (utility_jax.aot): the chunk is traced on the state's shapes and compiles in
-    # a thread while init compiles and runs (init's warm-up rollouts are an env-step program of
-    # their own); the same executables jit would build, so the same results.
-    aot = AheadOfTime(2) if mesh is None and hasattr(chunk, "trace") else None
-    latest = latest_checkpoint(ckpt_dir)
-    if latest is not None:
-        meta = read_meta(latest)
-        if meta.get("seeds") != seeds or meta.get("seed") != seed:
-            from utility_jax.errors import CheckpointError
-            raise CheckpointError(
-                f"checkpoint {latest} was written with seed={meta.get('seed')} seeds="
-                f"{meta.get('seeds')}, not seed={seed} seeds={seeds}: resume with the same seeds")
-        from utility_jax.sharding import placed_like
-
-        # Placed templates let orbax restore a checkpoint saved on another number of devices.
-        template = placed_like(jax.eval_shape(init, keys, hps, context), mesh)
-        done = int(meta["chunks_done"])
-        if aot is not None and done < (num_chunks if stop_after_chunks is None
-                                       else min(num_chunks, stop_after_chunks)):
-            chunk = aot.submit(chunk, template, hps, context, name=f"{desc} chunk")
-        ts = restore_checkpoint(latest, template)
-        truncate_jsonl(metrics_path, lambda r: r.get("chunk", 0) < done)
-    else:
-        if aot is not None:
-            if hasattr(init, "trace"):
-                init = aot.submit(init, keys, hps, context, name=f"{desc} init")
-                shapes = init.out_info
-            else:
-                shapes = jax.eval_shape(init, keys, hps, context)
-            chunk = aot.submit(chunk, shapes, hps, context, name=f"{desc} chunk")
-        ts = init(keys, hps, context)
-        done = 0
-        metrics_path.unlink(missing_ok=True)
-    # Commit fresh and restored states alike to the device, so the chunk compiles once for both.
-    ts = jax.block_until_ready(jax.device_put(ts, jax.devices()[0]) if mesh is None
-                               else shard_seeds(ts, mesh))
-    t_init = time.perf_counter() - t0
-
     total = num_chunks
     last = total if stop_after_chunks is None else min(total, stop_after_chunks)
-    records: list[dict] = []
-    t_first = None
-    t_loop = time.perf_counter()
-    bar = tqdm(range(done, last), total=total, initial=done, desc=desc, disable=not progress,
-               dynamic_ncols=True)
-    for c in bar:
-        tc = time.perf_counter()
-        ts, m = chunk(ts, hps, context)
-        m = jax.device_get(m)
-        if t_first is None:
-            t_first = time.perf_counter() - tc
-        recs = [{"chunk": c, "seed": seed + i, **{k: float(v[i]) for k, v in m.items()}}
-                for i in range(seeds)]
-        append_jsonl(metrics_path, recs)
-        records.extend(recs)
-        ev = [r["eval_return"] for r in recs]
-        bar.set_postfix(env_steps=int(recs[0]["env_steps"]),
-                        eval_return=f"{sum(ev) / len(ev):.1f}")
-        if (c + 1) % checkpoint_every == 0 or c + 1 == last:
-            save_checkpoint(ckpt_dir, c + 1, ts, {"chunks_done": c + 1, "seed": seed,
-                                                   "seeds": seeds})
-    bar.close()
+    # Ahead of time (utility_jax.aot): the chunk is traced on the state's shapes and compiles in
+    # a thread while init compiles and runs (init's warm-up rollouts are an env-step program of
+    # their own); the same executables jit would build, so the same results. On an error or an
+    # interruption the compiles not yet started are dropped.
+    aot = AheadOfTime(2) if mesh is None and hasattr(chunk, "trace") else None
+    with aot if aot is not None else contextlib.nullcontext():
+        latest = latest_checkpoint(ckpt_dir)
+        if latest is not None:
+            meta = read_meta(latest)
+            if meta.get("seeds") != seeds or meta.get("seed") != seed:
+                from utility_jax.errors import CheckpointError
+                raise CheckpointError(
+                    f"checkpoint {latest} was written with seed={meta.get('seed')} seeds="
+                    f"{meta.get('seeds')}, not seed={seed} seeds={seeds}: resume with the same "
+                    "seeds")
+            from utility_jax.sharding import placed_like
+
+            # Placed templates let orbax restore a checkpoint saved on another number of devices.
+            template = placed_like(jax.eval_shape(init, keys, hps, context), mesh)
+            done = int(meta["chunks_done"])
+            if aot is not None and done < last:
+                chunk = aot.submit(chunk, template, hps, context, name=f"{desc} chunk")
+            ts = restore_checkpoint(latest, template)
+            truncate_jsonl(metrics_path, lambda r: r.get("chunk", 0) < done)
+        else:
+            if aot is not None:
+                if hasattr(init, "trace"):
+                    init = aot.submit(init, keys, hps, context, name=f"{desc} init")
+                    shapes = init.out_info
+                else:
+                    shapes = jax.eval_shape(init, keys, hps, context)
+                chunk = aot.submit(chunk, shapes, hps, context, name=f"{desc} chunk")
+            ts = init(keys, hps, context)
+            done = 0
+            metrics_path.unlink(missing_ok=True)
+        # Commit fresh and restored states alike to the device, so the chunk compiles once for
+        # both.
+        ts = jax.block_until_ready(jax.device_put(ts, jax.devices()[0]) if mesh is None
+                                   else shard_seeds(ts, mesh))
+        t_init = time.perf_counter() - t0
+
+        records: list[dict] = []
+        t_first = None
+        t_loop = time.perf_counter()
+        bar = tqdm(range(done, last), total=total, initial=done, desc=desc, disable=not progress,
+                   dynamic_ncols=True)
+        for c in bar:
+            tc = time.perf_counter()
+            ts, m = chunk(ts, hps, context)
+            m = jax.device_get(m)
+            if t_first is None:
+                t_first = time.perf_counter() - tc
+            recs = [{"chunk": c, "seed": seed + i, **{k: float(v[i]) for k, v in m.items()}}
+                    for i in range(seeds)]
+            append_jsonl(metrics_path, recs)
+            records.extend(recs)
+            ev = [r["eval_return"] for r in recs]
+            bar.set_postfix(env_steps=int(recs[0]["env_steps"]),
+                            eval_return=f"{sum(ev) / len(ev):.1f}")
+            if (c + 1) % checkpoint_every == 0 or c + 1 == last:
+                save_checkpoint(ckpt_dir, c + 1, ts, {"chunks_done": c + 1, "seed": seed,
+                                                       "seeds": seeds})
+        bar.close()
     timing = {"init_s": t_init, "first_chunk_s": t_first,
               "loop_s": time.perf_counter() - t_loop, "chunks_run": last - done}
     if aot is not None:
-        aot.close()
         timing["aot_fallbacks"] = aot.fallbacks
     return ts, records, timing

@@ -302,6 +302,15 @@ def _fmt(recs: list[dict], name: str, spec: str = ".2f") -> str:
 
 def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs: list,
              keys: jax.Array, hp: ExplainHParams, batched: bool) -> list[Explanation]:
+    """``_explain_with`` and a pool of compile threads, whose unstarted compiles are dropped if
+    the stage fails or is interrupted."""
+    with AheadOfTime(cfg.compile_workers) as aot:
+        return _explain_with(aot, env, policy_fn, actors, cfg, out_dirs, keys, hp, batched)
+
+
+def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig,
+                  out_dirs: list, keys: jax.Array, hp: ExplainHParams,
+                  batched: bool) -> list[Explanation]:
     """The stage for S seeds (the leading axis of ``actors`` and ``keys``): every numerical step
     is one jitted program for all seeds (``_seed_map``), then one report per seed.
 
@@ -321,7 +330,6 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
 
     # ---- the stage's programs, traced now and compiled ahead of time -------------------------
     t = time.perf_counter()
-    aot = AheadOfTime(cfg.compile_workers)
 
     def ahead(name: str, f: Callable, in_axes: tuple, *args, donate: tuple = ()) -> Program:
         fn = jax.jit(_seed_map(f, in_axes, batched), donate_argnums=donate)
@@ -472,7 +480,6 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
     # ---- report ------------------------------------------------------------------------------
     t = time.perf_counter()
     r_hat_scaled = p_rhat(st.reward_params, scale, demos)
-    aot.close()
     batch = Explanation(reward_params=st.reward_params, reward_scale=scale, actor_params=actor,
                         q_params=q_params, pairs=pairs, cost_params=cost, level=level,
                         reward_net=irl.net, sac_nets=irl.sac.nets, q_net=q_net)
