@@ -206,8 +206,9 @@ class ImproveState(NamedTuple):
 
     sac: SACParams
     sac_opt: SACOptState
-    q_r: EvalCritic
-    q_c: EvalCritic
+    q: EvalCritic
+    """The policy critics stacked on a leading axis: [Q_r, Q_c] when the variant is constrained,
+    [Q_r] otherwise. One vmapped update trains both (half the kernels of two separate ones)."""
     theta: Any
     theta_opt: Any
     lam: jax.Array
@@ -307,8 +308,9 @@ class Improver:
         sac_opt = SACOptState(injected_adam(hp.sac.actor_lr).init(ctx.actor),
                               injected_adam(hp.sac.critic_lr).init(critic),
                               injected_adam(hp.sac.alpha_lr).init(sac.log_alpha))
-        q_r = eval_critic_init(self.eval_net, k_qr, obs_size, act_size, hp.critic_lr)
-        q_c = eval_critic_init(self.eval_net, k_qc, obs_size, act_size, hp.critic_lr)
+        q_keys = jnp.stack([k_qr, k_qc])[:self.num_eval_critics]
+        q = jax.vmap(lambda k: eval_critic_init(self.eval_net, k, obs_size, act_size,
+                                                hp.critic_lr))(q_keys)
         theta = shaping_init(self.shaping_net, k_th)
         theta_opt = injected_adam(hp.theta_lr).init(theta)
 
@@ -329,7 +331,7 @@ class Improver:
                                               jax.random.split(k_warm, s.learning_starts // s.num_envs))
         lam0 = jnp.asarray(hp.init_lambda, jnp.float32) if self.cfg.constrained else jnp.zeros(())
         state = ImproveState(
-            sac=sac, sac_opt=sac_opt, q_r=q_r, q_c=q_c, theta=theta, theta_opt=theta_opt,
+            sac=sac, sac_opt=sac_opt, q=q, theta=theta, theta_opt=theta_opt,
             lam=lam0, kappa_num=jnp.zeros(()), kappa_den=jnp.zeros(()), jc_mc=jnp.zeros(()),
             jc_mc_ema=jnp.zeros(()), jc_mc_weight=jnp.zeros(()),
             buffer=buffer, env_state=env_state,
@@ -359,24 +361,33 @@ class Improver:
             upd, c_opt = injected_adam(hp.sac.critic_lr).update(g, st.sac_opt.critic, st.sac.critic)
             critic = optax.apply_updates(st.sac.critic, upd)
             target = optax.incremental_update(critic, st.sac.target_critic, nets.tau)
-            q_r, q_c = self._eval_critic_updates(st, hp, ctx, batch, k_n)
+            q = self._eval_critic_updates(st, hp, ctx, batch, k_n)
             return st._replace(sac=st.sac._replace(critic=critic, target_critic=target),
-                               sac_opt=st.sac_opt._replace(critic=c_opt), q_r=q_r, q_c=q_c), None
+                               sac_opt=st.sac_opt._replace(critic=c_opt), q=q), None
 
         st, _ = jax.lax.scan(body, st, jax.random.split(key, self.cfg.critic_warmup_updates))
         return st
 
     def _eval_critic_updates(self, st: ImproveState, hp, ctx, batch: Transition, key):
+        """One expected-SARSA step of each policy critic (Q_r on r; Q_c on c if constrained),
+        vmapped over the stacked critics; returns the stacked critics."""
         next_a = self._sample_actions(st.sac.actor, batch.next_obs, key)
         g, tau = self.cfg.sac.discount, self.cfg.sac.tau
-        q_r, _ = eval_critic_update(self.eval_net, st.q_r, batch.obs, batch.action, batch.reward,
-                                    batch.next_obs, batch.discount, next_a, g, tau, hp.critic_lr)
-        if not self.cfg.constrained:
-            return q_r, st.q_c
-        c = self.cost(ctx, batch.obs, batch.action)
-        q_c, _ = eval_critic_update(self.eval_net, st.q_c, batch.obs, batch.action, c,
-                                    batch.next_obs, batch.discount, next_a, g, tau, hp.critic_lr)
-        return q_r, q_c
+        signals = [batch.reward]
+        if self.cfg.constrained:
+            signals.append(self.cost(ctx, batch.obs, batch.action))
+
+        def update(crit, signal):
+            return eval_critic_update(self.eval_net, crit, batch.obs, batch.action, signal,
+                                      batch.next_obs, batch.discount, next_a, g, tau,
+                                      hp.critic_lr)[0]
+
+        return jax.vmap(update)(st.q, jnp.stack(signals))
+
+    @property
+    def num_eval_critics(self) -> int:
+        """2 (Q_r, Q_c) when the variant is constrained, else 1 (Q_r)."""
+        return 2 if self.cfg.constrained else 1
 
     # ---- one iteration -----------------------------------------------------------------------
     def _env_step(self, st: ImproveState, ctx, key):
@@ -388,10 +399,11 @@ class Improver:
         buffer = buffer_insert(st.buffer, Transition(obs, action, ns.reward, ns.info["next_obs"],
                                                      1.0 - ns.info["terminated"]))
         samples = self._sample_actions(st.sac.actor, obs, k_v)
-        a_r = eval_advantage(self.eval_net, st.q_r.params, obs, action, samples)
+        adv = jax.vmap(lambda p: eval_advantage(self.eval_net, p, obs, action, samples))(
+            st.q.params)
         c = self.cost(ctx, obs, action)
-        a_c = eval_advantage(self.eval_net, st.q_c.params, obs, action, samples) \
-            if self.cfg.constrained else jnp.zeros_like(a_r)
+        a_r = adv[0]
+        a_c = adv[1] if self.cfg.constrained else jnp.zeros_like(a_r)
         tr = st.trace
         lam_r, lam_c = tr.lam_r + a_r, tr.lam_c + a_c
         step = SurrogateBatch(r=ns.reward, r_hat=self.r_hat_apply(ctx.r_hat, obs, action), cost=c,
@@ -426,8 +438,8 @@ class Improver:
             batch = buffer_sample(st.buffer, k_b, self.cfg.sac.batch_size)
             sac, sac_opt, m = sac_update(nets, st.sac, st.sac_opt, batch, k_u, hp.sac,
                                          self.train_reward, rp)
-            q_r, q_c = self._eval_critic_updates(st, hp, ctx, batch, k_e)
-            return st._replace(sac=sac, sac_opt=sac_opt, q_r=q_r, q_c=q_c), m
+            q = self._eval_critic_updates(st, hp, ctx, batch, k_e)
+            return st._replace(sac=sac, sac_opt=sac_opt, q=q), m
 
         n = self.cfg.n_inner * self.cfg.sac.grad_updates_per_step
         st, m = jax.lax.scan(body, st, jax.random.split(key, n))
@@ -436,7 +448,8 @@ class Improver:
     def jc_hat(self, st: ImproveState, key) -> jax.Array:
         """J_c(pi) = E_{s_0}[V_c(s_0)] over the current episodes' first observations (Q_c critic)."""
         samples = self._sample_actions(st.sac.actor, st.trace.start_obs, key)
-        v = eval_value(self.eval_net, st.q_c.params, st.trace.start_obs, samples)
+        q_c = jax.tree_util.tree_map(lambda x: x[1], st.q.params)
+        v = eval_value(self.eval_net, q_c, st.trace.start_obs, samples)
         return jnp.maximum(jnp.mean(v), 0.0)  # costs are >= 0, so is J_c
 
     def _middle(self, st: ImproveState, hp: ImproveHParams, ctx: ImproveContext):
