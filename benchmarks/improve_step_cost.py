@@ -24,19 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _time_chunks(chunk, state, args, n: int) -> tuple[float, list[float], object]:
-    """Compile+first call time, then the wall time of each of n further calls."""
+def _first_call_s(chunk, state, args) -> float:
+    """Wall time of the first call (trace, compile and one run)."""
     t = time.perf_counter()
-    state, m = chunk(state, *args)
+    _, m = chunk(state, *args)
     jax.block_until_ready(m)
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(n):
-        t = time.perf_counter()
-        state, m = chunk(state, *args)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t)
-    return first, times, m
+    return time.perf_counter() - t
 
 
 def main(argv=None) -> dict:
@@ -88,8 +81,9 @@ def main(argv=None) -> dict:
     kk = jax.random.split(jax.random.PRNGKey(5), 4)
     rp = RewardParams(net.init(kk[0], jnp.zeros((1, O)), jnp.zeros((1, A))), jnp.zeros(O),
                       jnp.ones(O))
-    cost = make_cost(jax.random.normal(kk[1], (10, O)), jax.random.uniform(kk[2], (10, A), minval=-1, maxval=1),
-                     jnp.ones(10), jax.random.normal(kk[3], (1000, O)),
+    cost = make_cost(jax.random.normal(kk[1], (10, O)),
+                     jax.random.uniform(kk[2], (10, A), minval=-1, maxval=1), jnp.ones(10),
+                     jax.random.normal(kk[3], (1000, O)),
                      jax.random.uniform(kk[3], (1000, A), minval=-1, maxval=1), jnp.ones(1000))
     one = ImproveContext(None, (rp, RewardScale(jnp.float32(1.0), jnp.float32(0.0))), cost)
     ctx = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), one)
@@ -111,8 +105,8 @@ def main(argv=None) -> dict:
            "machine": platform.processor() or platform.machine(),
            "env_steps_per_chunk_per_seed": u_steps, "timed_chunks": args.chunks}
     # Alternate the two methods chunk by chunk after their compiles, so drift hits both alike.
-    u_first, _, _ = _time_chunks(u_chunk, ist, (hps, ctx), 0)
-    s_first, _, _ = _time_chunks(s_chunk, ts, (hp_sac,), 0)
+    u_first = _first_call_s(u_chunk, ist, (hps, ctx))
+    s_first = _first_call_s(s_chunk, ts, (hp_sac,))
     ist = jax.jit(jax.vmap(imp.init))(keys, hps, ctx)
     ts = jax.jit(jax.vmap(sac.init))(keys, hp_sac)
     u_times, s_times = [], []
@@ -132,7 +126,7 @@ def main(argv=None) -> dict:
         "utility_env_steps_per_s": n * u_steps / u_med,
         "sac_continued_env_steps_per_s": n * s_steps / s_med,
         "steady_ratio_utility_vs_sac_continued": u_med / s_med,
-        "ratio_per_chunk": [u / s for u, s in zip(u_times, s_times)],
+        "ratio_per_chunk": [u / s for u, s in zip(u_times, s_times, strict=True)],
         "utility_eval_return_last": np.asarray(m["eval_return"]).tolist(),
     })
     print(f"UTILITY vs SAC continued, {args.task} {preset} preset, {n} seeds, {u_steps} env steps "

@@ -4,8 +4,9 @@ Measures, in one process on one device:
   (a) our SAC: env steps/s and gradient updates/s of the jitted chunk (compile excluded);
   (b) Brax's ``sac.train`` at the same num_envs / batch / grad updates per step: its own
       ``training/sps`` of the epochs after the first (the first includes compilation);
-  (c) the floor: raw env stepping of our wrapped env and of the bare Brax env at num_envs, plus one
-      isolated SAC gradient update; floor = env step + G x update (DESIGN section 7);
+  (c) the floor (DESIGN section 7): raw env stepping of our wrapped env and of the bare Brax env at
+      num_envs, plus G SAC gradient updates in one ``lax.scan``; floor = env step + that scan (one
+      update dispatched on its own is also timed, but G of those pay G host dispatches);
   (d) 1, 5 and 20 vmapped seeds (time per chunk relative to one seed);
   (e) compile time of the chunk; (f) peak device memory after each part (cumulative).
 Prints a table and writes JSON (``--out``). Absolute numbers vary between machines: read ratios.
@@ -257,8 +258,13 @@ def main():
     res["bench_wall_s"] = time.perf_counter() - t0
 
     ours = res["ours"]
-    floor = res["raw_env_wrapped"]["step_s"] + a.grad_updates * res["isolated_update_s"]
+    # Floor: one raw env step + G updates in one lax.scan (the loop's launch pattern). G separately
+    # dispatched updates (isolated_update_s, each its own jitted call) also pay G host dispatches,
+    # which the train loop does not: that sum is kept as floor_dispatched_train_step_s.
+    floor = res["raw_env_wrapped"]["step_s"] + res["G_updates_scan_s"]
     res["floor_train_step_s"] = floor
+    res["floor_dispatched_train_step_s"] = (res["raw_env_wrapped"]["step_s"]
+                                            + a.grad_updates * res["isolated_update_s"])
     res["ratio_train_step_to_floor"] = (ours["train_step_ms"] / 1e3) / floor
     # The chunk also runs one evaluation; the loop-only ratio excludes it.
     loop_step = (ours["chunk_s"] - ours["eval_s"]) / a.steps_per_chunk
@@ -273,8 +279,9 @@ def main():
         ("device", res["device"]),
         ("raw env steps/s (our wrapped env)", f"{res['raw_env_wrapped']['env_steps_per_s']:.0f}"),
         ("raw env steps/s (bare Brax env)", f"{res['raw_env_bare_brax']['env_steps_per_s']:.0f}"),
-        ("isolated grad update (ms)", f"{1e3 * res['isolated_update_s']:.3f}"),
-        ("floor train step (ms)", f"{1e3 * floor:.3f}"),
+        ("isolated grad update, own dispatch (ms)", f"{1e3 * res['isolated_update_s']:.3f}"),
+        (f"{a.grad_updates} grad updates in one scan (ms)", f"{1e3 * res['G_updates_scan_s']:.3f}"),
+        ("floor train step: env step + scan (ms)", f"{1e3 * floor:.3f}"),
         ("our train step (ms)", f"{ours['train_step_ms']:.3f}"),
         ("ratio to floor (incl. / excl. eval)",
          f"{res['ratio_train_step_to_floor']:.2f} / {res['ratio_train_step_to_floor_excl_eval']:.2f}"),

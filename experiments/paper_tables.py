@@ -117,7 +117,8 @@ def collect(out: Path) -> dict:
     """{setting: {task: {label: {"final": [...], "agent": [...], "wall_s": float,
     "continued": [...] | None}}}} from every results file under ``out``.
 
-    A method is compared with the agent (and SAC continued) of its own run."""
+    A method is compared with the agent (and SAC continued) of its own run; the "SAC agent"
+    column holds the agent of the last run recorded for that task."""
     table: dict = {}
     for f in sorted(out.glob("*_*.json")):
         d = json.loads(f.read_text())
@@ -126,7 +127,7 @@ def collect(out: Path) -> dict:
         cells = table.setdefault(d["setting"], {}).setdefault(d["task"], {})
         for r in d["runs"]:
             cont = r["methods"].get("sac", {}).get("final_per_seed")
-            cells.setdefault("SAC agent", {"final": r["agent"], "agent": r["agent"]})
+            cells["SAC agent"] = {"final": r["agent"], "agent": r["agent"]}  # the latest run's
             for v in r["methods"].values():
                 cells[v["label"]] = {"final": v["final_per_seed"], "agent": r["agent"],
                                      "continued": cont, "wall_s": v["wall_s"],
