@@ -89,8 +89,7 @@ def main(argv=None) -> dict:
     ctx = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), one)
     ctx = ctx._replace(actor=jax.tree_util.tree_map(jnp.copy, ts.params.actor))
     imp = Improver(icfg, env, scaled_reward_fn(net), cost_fn)
-    hps = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (n,)),
-                                 ImproveHParams(budget=0.5))
+    hps = sweep_hparams(ImproveHParams(budget=0.5), n)
     ist = jax.jit(jax.vmap(imp.init))(keys, hps, ctx)
 
     u_chunk = jax.jit(jax.vmap(imp.chunk), donate_argnums=(0,))

@@ -112,8 +112,7 @@ def run_chunks(
         hps, context = shard_seeds(hps, mesh), shard_seeds(context, mesh, seeds=seeds)
 
     t0 = time.perf_counter()
-    total = num_chunks
-    last = total if stop_after_chunks is None else min(total, stop_after_chunks)
+    last = num_chunks if stop_after_chunks is None else min(num_chunks, stop_after_chunks)
     # Ahead of time (utility_jax.aot): the chunk is traced on the state's shapes and compiles in
     # a thread while init compiles and runs (init's warm-up rollouts are an env-step program of
     # their own); the same executables jit would build, so the same results. On an error or an
@@ -158,7 +157,7 @@ def run_chunks(
         records: list[dict] = []
         t_first = None
         t_loop = time.perf_counter()
-        bar = tqdm(range(done, last), total=total, initial=done, desc=desc, disable=not progress,
+        bar = tqdm(range(done, last), total=num_chunks, initial=done, desc=desc, disable=not progress,
                    dynamic_ncols=True)
         for c in bar:
             tc = time.perf_counter()

@@ -273,6 +273,7 @@ def make_train(cfg: SACConfig, env: Any, reward_fn: RewardFn = identity_reward):
     return SAC(cfg, env, reward_fn).train
 
 
-def sweep_hparams(hp: SACHParams, n: int) -> SACHParams:
-    """Broadcast every field of hp to a leading seed axis of size n (for vmapped sweeps)."""
+def sweep_hparams(hp: Any, n: int) -> Any:
+    """Broadcast every field of hp (SACHParams, or any pytree of scalar hyperparameters such as
+    ImproveHParams) to a leading seed axis of size n (for vmapped sweeps)."""
     return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (n,)), hp)
