@@ -7,6 +7,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,6 +34,13 @@ def test_cell_is_recorded_skipped_when_done_and_rendered(tmp_path, capsys):
     assert len(run["agent"]) == 2 and all(len(v["final_per_seed"]) == 2
                                           for v in run["methods"].values())
     assert run["commit"] and "--methods sac constraint-only" in run["command"]
+    # Each method's improvement curve: its own env steps from 0 (SAC continued's counter minus the
+    # agent's steps), one evaluation per chunk and seed; the last point is the final return.
+    for m in ("sac", "constraint-only"):
+        c = run["methods"][m]["curve"]
+        assert len(c["eval_per_seed"]) == 2 and len(c["eval_per_seed"][0]) == len(c["env_steps"])
+        assert 0 < c["env_steps"][0] < c["env_steps"][-1] <= run["improve_env_steps"]
+        assert [row[-1] for row in c["eval_per_seed"]] == run["methods"][m]["final_per_seed"]
     assert not work.exists()  # run directories are removed unless --keep
     pt.main(argv)  # both methods recorded: nothing runs, nothing is appended
     assert len(json.loads((out / "delayed_point_mass.json").read_text())["runs"]) == 1
@@ -60,3 +68,36 @@ def test_cell_shows_paired_differences_and_drops_a_percentage_of_an_agent_at_zer
     txt = pt.cell_text(weak)
     assert "vs agent" in txt and "%" not in txt and "vs continued" not in txt
     assert pt.cell_text(weak, is_agent=True).count("[") == 1
+
+
+def _load_figure2():
+    spec = importlib.util.spec_from_file_location("figure2_curves",
+                                                  ROOT / "experiments" / "figure2_curves.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(tmp_path):
+    f2 = _load_figure2()
+    curve = lambda rows: {"env_steps": [10.0, 20.0], "eval_per_seed": rows}  # noqa: E731
+    runs = [{"agent": [0.0, 2.0], "commit": "a",
+             "methods": {"sac": {"label": "SAC continued", "curve": curve([[1, 2], [3, 4]])},
+                         "rice": {"label": "RICE", "curve": None}}},  # a run from before curves
+            {"agent": [4.0, 6.0], "commit": "b",
+             "methods": {"utility": {"label": "UTILITY", "curve": curve([[5, 7], [9, 13]])}}},
+            {"agent": [1.0, 1.0], "commit": "c",
+             "methods": {"sac": {"label": "SAC continued", "curve": curve([[0, 0], [2, 2]])}}}]
+    (tmp_path / "delayed_ant.json").write_text(json.dumps({"runs": runs}))
+    s = f2.main(["--results", str(tmp_path), "--tasks", "hopper", "ant"])
+    assert s["missing"] == ["hopper"] and list(s["panels"]) == ["ant"]
+    ant = s["panels"]["ant"]
+    assert set(ant) == {"SAC continued", "UTILITY"}  # RICE recorded no curve
+    assert ant["SAC continued"]["commit"] == "c" and ant["SAC continued"]["mean"] == [1.0, 1.0]
+    assert ant["UTILITY"]["mean"] == [7.0, 10.0]
+    assert np.allclose(ant["UTILITY"]["std"], [np.std([5, 9], ddof=1), np.std([7, 13], ddof=1)])
+    assert ant["UTILITY"]["agent_mean"] == 5.0
+    assert (tmp_path / "figure2_delayed.png").stat().st_size > 0
+    assert json.loads((tmp_path / "figure2_delayed.json").read_text())["missing"] == ["hopper"]
+    with pytest.raises(SystemExit, match="no recorded curves"):
+        f2.main(["--results", str(tmp_path), "--setting", "dense"])

@@ -160,6 +160,16 @@ def _per_seed(records: list[dict], seeds: int) -> list[float]:
     return [float(r["eval_return"]) for r in records if r["chunk"] == last][:seeds]
 
 
+def _improvement_curve(records: list[dict], start_steps: float) -> dict:
+    """A method's evaluation curve for the report: {"env_steps": [C] env steps of its own since
+    it started (``start_steps`` subtracted from the recorded counter), "eval_per_seed": [S][C]
+    deterministic ground-truth returns}."""
+    from utility_jax.report.pipeline_report import eval_curve
+
+    x, y = eval_curve(records)
+    return {"env_steps": (x - start_steps).tolist(), "eval_per_seed": y.tolist()}
+
+
 def _final(records: list[dict], seeds: int) -> tuple[float, float]:
     vals = np.array(_per_seed(records, seeds))
     # Sample std (ddof=1) as in the results tables (utility_jax.report.stats); 0 for one seed.
@@ -379,10 +389,11 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
     # ---- report ------------------------------------------------------------------------------
     from utility_jax.report.pipeline_report import plot_dual, plot_returns, plot_shaping
 
-    # SAC continued counts env steps on from the agent's; the methods that start from pi_hat are
-    # placed after the agent's steps too (the explanation's own env steps are reported, not drawn).
-    offsets = {METHOD_LABELS[m]: float(cfg.agent.total_env_steps) for m in methods
-               if m in UTILITY_VARIANTS}
+    # SAC continued counts env steps on from the agent's; every other method counts its own from
+    # 0 and is placed after the agent's steps (the explanation's own env steps are reported, not
+    # drawn).
+    agent_steps = float(cfg.agent.total_env_steps)
+    offsets = {method_label(m, cfg.agent_algo): agent_steps for m in methods if m != "sac"}
     plot_returns(run_dir / "returns.png", {a_label: agent_records, **records}, offsets=offsets)
     figures = ["returns.png"]
     constrained = [m for m in methods if m in UTILITY_VARIANTS and improvers[m].cfg.constrained]
@@ -440,6 +451,8 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
                          if isinstance(v, (int, float)) and not isinstance(v, bool)}
                         if ex0 is not None else {}),
         "stage_wall_s": {k: round(v, 1) for k, v in walls.items()},
+        "curves": {label: _improvement_curve(recs, agent_steps if label == method_label(
+            "sac", cfg.agent_algo) else 0.0) for label, recs in records.items()},
     }
     if "sac" in walls:
         summary["wall_ratio_vs_sac_continued"] = {

@@ -11,8 +11,9 @@ import numpy as np
 from utility_jax.report.metrics import to_jsonable
 
 
-def _curve(records: list[dict], key: str = "eval_return"):
-    """(env_steps[C], values[S, C]) from per-(chunk, seed) metric records."""
+def eval_curve(records: list[dict], key: str = "eval_return"):
+    """(env_steps[C], values[S, C]) from per-(chunk, seed) metric records (seeds and chunks in
+    ascending order; a record repeated by a resumed stage counts once, the last one)."""
     seeds = sorted({r["seed"] for r in records})
     chunks = sorted({r["chunk"] for r in records})
     by = {(r["seed"], r["chunk"]): r for r in records}
@@ -33,7 +34,7 @@ def plot_returns(path: Path, curves: dict[str, list[dict]], offsets: dict[str, f
     for name, recs in curves.items():
         if not recs:
             continue
-        x, y = _curve(recs)
+        x, y = eval_curve(recs)
         x = x + (offsets or {}).get(name, 0.0)
         m, s = y.mean(0), y.std(0)
         ax.plot(x, m, label=f"{name} ({y.shape[0]} seed{'s' if y.shape[0] > 1 else ''})")
@@ -58,7 +59,7 @@ def plot_dual(path: Path, records: list[dict]):
     seeds = sorted({r["seed"] for r in records})
     budget = {r["seed"]: r["budget"] for r in records if "budget" in r}
     for key, ax in (("lambda", axes[0]), ("jc_mc", axes[1])):
-        x, y = _curve(records, key)
+        x, y = eval_curve(records, key)
         for i, row in enumerate(y):
             line, = ax.plot(x, row, alpha=0.8, label=f"seed {seeds[i]}")
             if key == "jc_mc" and seeds[i] in budget:

@@ -1,0 +1,104 @@
+"""Figure 2 of the paper: improvement curves (ground-truth return over the improvement's env steps,
+mean ± std over seeds), one panel per task, from the runs that ``experiments/paper_tables.py``
+accumulated under ``results/paper``.
+
+    python experiments/figure2_curves.py --setting delayed   # -> results/paper/figure2_delayed.png
+    python experiments/figure2_curves.py --setting dense --tasks ant hopper
+
+Each method's curve is taken from the last run of that task that recorded it (the run's ``curve``:
+its deterministic evaluation after every improvement chunk, per seed; x = the method's own env
+steps since it started, so SAC continued and the methods starting from pi_hat share the axis).
+The SAC agent's final return in that run is drawn as a dashed line. A task or method without a
+recorded curve is left out and named in the JSON's ``missing``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+PAPER_TASKS = ("halfcheetah", "hopper", "walker2d", "ant")
+"""Panel order of the paper's Figure 2: (a) HalfCheetah (b) Hopper (c) Walker (d) Ant."""
+
+
+def task_curves(data: dict) -> dict:
+    """{label: {"env_steps": [C], "mean": [C], "std": [C], "seeds": S, "agent_mean": float}} from
+    one ``<setting>_<task>.json`` of paper_tables: the last run that recorded each method's curve.
+    The std is the sample std over seeds (ddof=1; 0 for one seed), as in the tables."""
+    out: dict = {}
+    for run in data["runs"]:
+        agent = float(np.mean(run["agent"]))
+        for m in run["methods"].values():
+            c = m.get("curve")
+            if not c:
+                continue
+            y = np.asarray(c["eval_per_seed"], float)
+            out[m["label"]] = {
+                "env_steps": list(map(float, c["env_steps"])), "mean": y.mean(0).tolist(),
+                "std": (y.std(0, ddof=1) if y.shape[0] > 1 else np.zeros(y.shape[1])).tolist(),
+                "seeds": int(y.shape[0]), "agent_mean": agent, "commit": run.get("commit")}
+    return out
+
+
+def figure2(results: Path, setting: str, tasks: list[str], out: Path) -> dict:
+    """Collect every task's curves, plot the panels to ``<out>/figure2_<setting>.png`` and write
+    the plotted numbers to ``<out>/figure2_<setting>.json``; returns that JSON's content."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels, missing = {}, []
+    for task in tasks:
+        f = results / f"{setting}_{task}.json"
+        curves = task_curves(json.loads(f.read_text())) if f.exists() else {}
+        if curves:
+            panels[task] = curves
+        else:
+            missing.append(task)
+    if not panels:
+        raise SystemExit(f"no recorded curves for setting {setting!r} under {results} (tasks "
+                         f"{', '.join(tasks)}): run experiments/paper_tables.py first")
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
+    for ax, (task, curves) in zip(axes[0], panels.items(), strict=True):
+        for label, c in curves.items():
+            x = np.asarray(c["env_steps"]) / 1e4
+            m, s = np.asarray(c["mean"]), np.asarray(c["std"])
+            ax.plot(x, m, marker="o", ms=3, label=f"{label} ({c['seeds']})")
+            ax.fill_between(x, m - s, m + s, alpha=0.18)
+        agent = next(iter(curves.values()))["agent_mean"]
+        ax.axhline(agent, color="k", ls="--", lw=1, label="SAC agent")
+        ax.set_title(f"{setting} {task}")
+        ax.set_xlabel("improvement env steps (x1e4)")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("ground-truth return (mean ± std over seeds)")
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / f"figure2_{setting}.png", dpi=120)
+    plt.close(fig)
+    summary = {"setting": setting, "panels": panels, "missing": missing}
+    (out / f"figure2_{setting}.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """CLI entry point (see the module docstring)."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--setting", default="delayed", help="delayed, dense, delayed1000, dense1000")
+    p.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS))
+    p.add_argument("--results", type=Path, default=Path("results/paper"),
+                   help="folder of paper_tables' <setting>_<task>.json files")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: --results)")
+    a = p.parse_args(argv)
+    s = figure2(a.results, a.setting, a.tasks, a.out or a.results)
+    print(f"[figure2] {a.setting}: panels {', '.join(s['panels'])}"
+          + (f"; no curves for {', '.join(s['missing'])}" if s["missing"] else ""))
+    return s
+
+
+if __name__ == "__main__":
+    main()
