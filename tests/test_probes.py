@@ -255,3 +255,16 @@ def test_probe_arguments_are_checked():
         make_env("point_mass", max_speed=0.0)
     env = make_env("point_mass", backend="mjx", goal=(0.0, 0.0))  # backend accepted, ignored
     assert env.raw_env.goal == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("task, length", [("probe_onestep", 1.0), ("probe_constant", 7.0)])
+def test_evaluation_counts_the_first_episodes_return_and_length(task, length):
+    """evaluate_policy: the first episode only (one-step episodes: return 1, length 1, although
+    the env auto-resets and keeps paying); a time-limited episode: return = length = T."""
+    from utility_jax.agents.common import evaluate_policy
+
+    env = make_env(task, delay=0, episode_length=7)
+    ev = jax.jit(lambda k: evaluate_policy(env, lambda o: jnp.zeros((o.shape[0], 1)), k, 3))(
+        jax.random.PRNGKey(0))
+    assert float(ev["eval_length"]) == length
+    assert float(ev["eval_return"]) == pytest.approx(length) and float(ev["eval_return_std"]) == 0.0

@@ -163,11 +163,14 @@ def _per_seed(records: list[dict], seeds: int) -> list[float]:
 def _improvement_curve(records: list[dict], start_steps: float) -> dict:
     """A method's evaluation curve for the report: {"env_steps": [C] env steps of its own since
     it started (``start_steps`` subtracted from the recorded counter), "eval_per_seed": [S][C]
-    deterministic ground-truth returns}."""
+    deterministic ground-truth returns, "length_per_seed": [S][C] their mean episode lengths
+    (NaN in records from before lengths were recorded)}."""
     from utility_jax.report.pipeline_report import eval_curve
 
     x, y = eval_curve(records)
-    return {"env_steps": (x - start_steps).tolist(), "eval_per_seed": y.tolist()}
+    _, n = eval_curve(records, "eval_length")
+    return {"env_steps": (x - start_steps).tolist(), "eval_per_seed": y.tolist(),
+            "length_per_seed": [[None if np.isnan(v) else float(v) for v in row] for row in n]}
 
 
 def _final(records: list[dict], seeds: int) -> tuple[float, float]:

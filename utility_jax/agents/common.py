@@ -1,7 +1,7 @@
-"""Pieces shared by the PPO and TD3 base agents (same conventions as the SAC core in ``train.py``).
+"""Pieces shared by the SAC, PPO and TD3 base agents (the conventions of the SAC core in ``train.py``).
 
 * :func:`transition` turns (state, action, next state) into the replay row the SAC core stores.
-* :func:`evaluate_policy` is the deterministic ground-truth evaluation of ``SAC.evaluate`` for any
+* :func:`evaluate_policy` is the deterministic ground-truth evaluation (``SAC.evaluate``) for any
   ``act(obs[B, O]) -> action[B, A]``.
 * :func:`clip_by_global_norm` clips a gradient pytree with a (traced, sweepable) maximum norm.
 """
@@ -33,21 +33,24 @@ def evaluate_policy(env: Any, act: Callable[[jax.Array], jax.Array], key: jax.Ar
     """Run ``act`` on ``episodes`` fresh episodes (parallel envs) for ``env.episode_length`` steps.
 
     Returns the mean and std of the undiscounted ground-truth (dense) return of the first episode
-    of each env; the delayed return equals the dense one, so this is the task's true return.
+    of each env (the delayed return equals the dense one, so this is the task's true return), and
+    ``eval_length``, the mean length of those episodes (below ``env.episode_length`` when the
+    policy terminates early, e.g. an ant that flips over).
     """
     states = jax.vmap(env.reset)(jax.random.split(key, episodes))
 
     def step(carry, _):
-        state, ret, alive = carry
+        state, ret, alive, length = carry
         state = jax.vmap(env.step)(state, act(state.obs))
         ret = ret + alive * state.info["dense_reward"]
+        length = length + alive
         alive = alive * (1.0 - state.done)
-        return (state, ret, alive), None
+        return (state, ret, alive, length), None
 
     zeros = jnp.zeros(episodes)
-    (_, ret, _), _ = jax.lax.scan(step, (states, zeros, zeros + 1.0), None,
-                                  length=env.episode_length)
-    return {"eval_return": ret.mean(), "eval_return_std": ret.std()}
+    (_, ret, _, length), _ = jax.lax.scan(step, (states, zeros, zeros + 1.0, zeros), None,
+                                          length=env.episode_length)
+    return {"eval_return": ret.mean(), "eval_return_std": ret.std(), "eval_length": length.mean()}
 
 
 def global_norm(tree: Any) -> jax.Array:

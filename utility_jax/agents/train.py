@@ -16,6 +16,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from utility_jax.agents.common import evaluate_policy
 from utility_jax.agents.replay import (
     ReplayBuffer,
     Transition,
@@ -239,23 +240,11 @@ class SAC:
         """Deterministic policy (tanh of the mean) on eval_episodes fresh episodes; ground truth.
 
         Returns the mean and std of the undiscounted ground-truth return of the first episode of
-        each eval env (the delayed return equals the dense return, so either can be summed).
+        each eval env (the delayed return equals the dense return, so either can be summed) and
+        their mean length (``utility_jax.agents.common.evaluate_policy``).
         """
-        nets = self.nets
-        states = jax.vmap(self.env.reset)(jax.random.split(key, self.cfg.eval_episodes))
-
-        def step(carry, _):
-            state, ret, alive = carry
-            action = policy_mode(nets, actor_params, state.obs)
-            state = jax.vmap(self.env.step)(state, action)
-            ret = ret + alive * state.info["dense_reward"]
-            alive = alive * (1.0 - state.done)
-            return (state, ret, alive), None
-
-        zeros = jnp.zeros(self.cfg.eval_episodes)
-        (_, ret, _), _ = jax.lax.scan(step, (states, zeros, zeros + 1.0), None,
-                                      length=self.env.episode_length)
-        return {"eval_return": ret.mean(), "eval_return_std": ret.std()}
+        return evaluate_policy(self.env, lambda obs: policy_mode(self.nets, actor_params, obs),
+                               key, self.cfg.eval_episodes)
 
     def train(self, key: jax.Array, hp: SACHParams = SACHParams(), reward_params: Any = None):
         """The whole run as one program: init, then num_chunks chunks. Returns (state, metrics).
