@@ -64,12 +64,16 @@ def run_setting(task, delay, seeds, env_steps, preset, out: Path) -> dict:
             "eval_return": m["eval_return"].tolist(),          # [seed][chunk]
             "train_return": m["train_return"].tolist(),
             "alpha": m["alpha"].tolist(),
-            "final_eval_mean": float(final.mean()), "final_eval_std": float(final.std()),
+            "eval_length": m["eval_length"].tolist(),         # [seed][chunk] mean episode length
+            "final_eval_mean": float(final.mean()),
+            "final_eval_std": float(final.std(ddof=1)) if seeds > 1 else 0.0,  # sample std
+            "final_eval_length_mean": float(m["eval_length"][:, -1].mean()),
             "best_eval_mean": float(m["eval_return"].mean(0).max()),
         }
         (out / f"{name}.partial.json").write_text(json.dumps(res, indent=1))
         print(f"[{name}] chunk {i + 1}/{cfg.num_chunks} env steps {res['env_steps'][-1]} "
-              f"eval {final.mean():.1f} ± {final.std():.1f} ({wall:.0f}s)", flush=True)
+              f"eval {final.mean():.1f} ± {res['final_eval_std']:.1f}, episode length "
+              f"{res['final_eval_length_mean']:.0f} ({wall:.0f}s)", flush=True)
     (out / f"{name}.partial.json").unlink(missing_ok=True)
     (out / f"{name}.json").write_text(json.dumps(res, indent=1))
     return res
