@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Literal, Optional
 
+import numpy as np
 import tyro
 
 Method = Literal["sac", "utility", "rice", "sil", "lir", "shaping-only", "constraint-only",
@@ -140,7 +141,7 @@ def main(argv: list[str] | None = None) -> Path:
 
     import jax
 
-    from utility_jax.agents.algos import ALGORITHMS, actor_params, make_agent, run_agent
+    from utility_jax.agents.algos import ALGORITHMS, actor_params, make_agent, run_agent, zero_action_actor
     from utility_jax.envs import make_env
     from utility_jax.pipeline import check_methods
     from utility_jax.presets import agent_preset, resolve_preset
@@ -230,10 +231,18 @@ def main(argv: list[str] | None = None) -> Path:
 
     # Stage: evaluate ---------------------------------------------------------------------
     keys = jax.random.split(jax.random.PRNGKey(10_000 + args.seed), args.seeds)
-    ev = jax.device_get(jax.jit(jax.vmap(lambda t, k: agent.evaluate(actor_params(agent, t), k)))(
-        ts, keys))
+    evaluate = jax.jit(jax.vmap(agent.evaluate))
+    actor = actor_params(agent, ts)
+    ev = jax.device_get(evaluate(actor, keys))
+    # The "do nothing" reference (a = 0 every step) on the same episodes, through the same
+    # compiled program: an agent below it has learned something worse than standing still.
+    ev0 = jax.device_get(evaluate(zero_action_actor(agent, actor), keys))
     evaluation = {"per_seed_eval_return": ev["eval_return"].tolist(),
                   "mean": float(ev["eval_return"].mean()), "std": float(ev["eval_return"].std()),
+                  "per_seed_eval_length": ev["eval_length"].tolist(),
+                  "zero_action": {"per_seed_eval_return": ev0["eval_return"].tolist(),
+                                  "mean": float(ev0["eval_return"].mean()),
+                                  "per_seed_eval_length": ev0["eval_length"].tolist()},
                   "episodes_per_seed": cfg.eval_episodes, "agent_wall_s": t_agent,
                   "timing": timing}
     (run_dir / "agent" / "evaluation.json").write_text(json.dumps(to_jsonable(evaluation),
@@ -242,13 +251,19 @@ def main(argv: list[str] | None = None) -> Path:
           f"{evaluation['std']:.1f} over {args.seeds} seed(s) ({t_agent:.0f} s; evaluate stage, "
           f"{cfg.eval_episodes} fresh episodes per seed; the final table uses the last chunk's "
           "evaluation, as for every method)")
+    print(f"[utility_jax] reference: the zero-action policy (a = 0) scores "
+          f"{evaluation['zero_action']['mean']:.1f} on the same episodes (episode length "
+          f"{float(ev0['eval_length'].mean()):.0f}; the agent's {float(ev['eval_length'].mean()):.0f})")
 
     if args.agent_only:
         summary = ["# utility_jax run", "", f"- task: {args.task} (delay {args.delay}, "
                    f"T={args.episode_length}), preset {preset}, seeds {args.seeds}",
                    f"- agent ({args.agent_algo.upper()}) ground-truth return: "
                    f"{evaluation['mean']:.2f} ± "
-                   f"{evaluation['std']:.2f}", "- --agent-only: explain/improve not run", ""]
+                   f"{evaluation['std']:.2f}",
+                   f"- reference, the zero-action policy (a = 0): "
+                   f"{evaluation['zero_action']['mean']:.2f}",
+                   "- --agent-only: explain/improve not run", ""]
         (run_dir / "report.md").write_text("\n".join(summary))
         print(f"[utility_jax] wrote {run_dir}/report.md")
         return run_dir
@@ -277,6 +292,9 @@ def main(argv: list[str] | None = None) -> Path:
                "preset": preset, "seeds": args.seeds, "device": jax.devices()[0].device_kind,
                **out["summary"]}
     summary["stage_wall_s"]["agent"] = round(t_agent, 1)
+    zr = np.asarray(evaluation["zero_action"]["per_seed_eval_return"])
+    summary["reference_returns"] = {"zero action (a = 0)": (
+        float(zr.mean()), float(zr.std(ddof=1)) if zr.size > 1 else 0.0)}
     path = write_report(run_dir, summary, out["figures"])
     for name, (m, s) in summary["final_returns"].items():
         print(f"[utility_jax] {name}: {m:.2f} ± {s:.2f}")

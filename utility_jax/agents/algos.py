@@ -5,7 +5,7 @@ Every agent object has the same protocol:
 * ``agent.cfg`` (static dataclass with ``validate()`` and ``num_chunks``),
 * ``agent.init(key, hp) -> state`` and ``agent.chunk(state, hp, reward_params) -> (state, metrics)``
   with ``metrics["eval_return"]`` and ``metrics["env_steps"]``,
-* ``agent.evaluate(actor, key) -> {"eval_return", "eval_return_std"}`` and
+* ``agent.evaluate(actor, key) -> {"eval_return", "eval_return_std", "eval_length"}`` and
   ``agent.train(key, hp, reward_params) -> (state, stacked metrics)``.
 
 :func:`actor_params` and :func:`policy_fn` turn a train state into the black-box
@@ -74,6 +74,21 @@ def actor_params(agent: Any, ts: Any) -> Any:
     if isinstance(agent, SAC):
         return ts.params.actor
     return agent.actor_params(ts)
+
+
+def zero_action_actor(agent: Any, actor: Any) -> Any:
+    """``actor`` (any leading batch axes) with its policy network's parameters set to zero: the
+    deterministic policy of every base agent then outputs a = 0, the centre of the action box,
+    whatever the observation. ``agent.evaluate`` on it scores the "do nothing" reference policy
+    with the agent's own compiled evaluation (same shapes, so no new compile). PPO's observation
+    statistics are kept (the normaliser would divide by zero variances)."""
+    import jax
+    import jax.numpy as jnp
+
+    zeros = lambda tree: jax.tree_util.tree_map(jnp.zeros_like, tree)  # noqa: E731
+    if isinstance(agent, PPO):
+        return actor._replace(policy=zeros(actor.policy))
+    return zeros(actor)
 
 
 def policy_fn(agent: Any, deterministic: bool = False):

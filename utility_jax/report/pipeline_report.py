@@ -112,6 +112,8 @@ def write_report(run_dir: Path, summary: dict[str, Any], figures: list[str]) -> 
              "", "| method | final ground-truth return (mean ± std over seeds) |", "|---|---|"]
     for name, ms in res.items():
         lines.append(f"| {name} | {_fmt(ms)} |")
+    for name, ms in summary.get("reference_returns", {}).items():  # not a method: a yardstick
+        lines.append(f"| *reference: {name}* | {_fmt(ms)} |")
     ex = summary.get("explanation", {})
     if ex:
         lines += ["", "## Explanation", ""]
