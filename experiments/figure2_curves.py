@@ -8,8 +8,11 @@ accumulated under ``results/paper``.
 Each method's curve is taken from the last run of that task that recorded it (the run's ``curve``:
 its deterministic evaluation after every improvement chunk, per seed; x = the method's own env
 steps since it started, so SAC continued and the methods starting from pi_hat share the axis).
-The SAC agent's final return in that run is drawn as a dashed line. A task or method without a
-recorded curve is left out and named in the JSON's ``missing``.
+The SAC agent's final return in that run is drawn as a dashed line, and the zero-action policy
+(a = 0 every step, a yardstick: an agent below it has learned worse than standing still) as a
+dotted one: from the run's own evaluation where it recorded one, else from
+``experiments/reference_policies.py``'s JSON (``--reference``; its label then says so). A task or
+method without a recorded curve is left out and named in the JSON's ``missing``.
 """
 
 from __future__ import annotations
@@ -25,12 +28,14 @@ PAPER_TASKS = ("halfcheetah", "hopper", "walker2d", "ant")
 
 
 def task_curves(data: dict) -> dict:
-    """{label: {"env_steps": [C], "mean": [C], "std": [C], "seeds": S, "agent_mean": float}} from
-    one ``<setting>_<task>.json`` of paper_tables: the last run that recorded each method's curve.
-    The std is the sample std over seeds (ddof=1; 0 for one seed), as in the tables."""
+    """{label: {"env_steps": [C], "mean": [C], "std": [C], "seeds": S, "agent_mean": float,
+    "zero_action_mean": float | None (that run's)}} from one ``<setting>_<task>.json`` of paper_tables: the
+    last run that recorded each method's curve. The std is the sample std over seeds (ddof=1; 0
+    for one seed), as in the tables."""
     out: dict = {}
     for run in data["runs"]:
         agent = float(np.mean(run["agent"]))
+        zero = float(np.mean(run["zero_action"])) if run.get("zero_action") else None
         for m in run["methods"].values():
             c = m.get("curve")
             if not c:
@@ -39,26 +44,50 @@ def task_curves(data: dict) -> dict:
             out[m["label"]] = {
                 "env_steps": list(map(float, c["env_steps"])), "mean": y.mean(0).tolist(),
                 "std": (y.std(0, ddof=1) if y.shape[0] > 1 else np.zeros(y.shape[1])).tolist(),
-                "seeds": int(y.shape[0]), "agent_mean": agent, "commit": run.get("commit")}
+                "seeds": int(y.shape[0]), "agent_mean": agent, "zero_action_mean": zero,
+                "commit": run.get("commit")}
     return out
 
 
-def figure2(results: Path, setting: str, tasks: list[str], out: Path) -> dict:
+def reference_zero_action(path: Path | None, task: str, episode_length: int) -> float | None:
+    """The zero-action return of ``task`` from ``experiments/reference_policies.py``'s JSON, or
+    None when the file is missing, lacks the task, or was made at another episode length."""
+    if path is None or not path.exists():
+        return None
+    d = json.loads(path.read_text())
+    row = d.get("tasks", {}).get(task, {}).get("0.0")
+    if row is None or d.get("episode_length") != episode_length:
+        return None
+    return float(row["return_mean"])
+
+
+def figure2(results: Path, setting: str, tasks: list[str], out: Path,
+            reference: Path | None = None) -> dict:
     """Collect every task's curves, plot the panels to ``<out>/figure2_<setting>.png`` and write
-    the plotted numbers to ``<out>/figure2_<setting>.json``; returns that JSON's content."""
+    the plotted numbers to ``<out>/figure2_<setting>.json``; returns that JSON's content.
+    ``reference``: reference_policies.py's JSON, for runs that recorded no zero-action return."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels, missing = {}, []
+    panels, missing, zero_lines = {}, [], {}
     for task in tasks:
         f = results / f"{setting}_{task}.json"
-        curves = task_curves(json.loads(f.read_text())) if f.exists() else {}
-        if curves:
-            panels[task] = curves
-        else:
+        data = json.loads(f.read_text()) if f.exists() else {}
+        curves = task_curves(data) if data else {}
+        if not curves:
             missing.append(task)
+            continue
+        panels[task] = curves
+        own = next((float(np.mean(r["zero_action"])) for r in reversed(data["runs"])
+                    if r.get("zero_action")), None)  # the last run that recorded it
+        if own is not None:
+            zero_lines[task] = {"value": own, "source": "this run's evaluation episodes"}
+        else:
+            z = reference_zero_action(reference, task, data.get("episode_length", 100))
+            if z is not None:
+                zero_lines[task] = {"value": z, "source": str(reference)}
     if not panels:
         raise SystemExit(f"no recorded curves for setting {setting!r} under {results} (tasks "
                          f"{', '.join(tasks)}): run experiments/paper_tables.py first")
@@ -71,6 +100,10 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path) -> dict:
             ax.fill_between(x, m - s, m + s, alpha=0.18)
         agent = next(iter(curves.values()))["agent_mean"]
         ax.axhline(agent, color="k", ls="--", lw=1, label="SAC agent")
+        if task in zero_lines:
+            own = zero_lines[task]["source"].startswith("this run")
+            ax.axhline(zero_lines[task]["value"], color="gray", ls=":", lw=1.2,
+                       label="zero action" + ("" if own else " (reference_policies)"))
         ax.set_title(f"{setting} {task}")
         ax.set_xlabel("improvement env steps (x1e4)")
         ax.grid(alpha=0.3)
@@ -80,7 +113,8 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     fig.savefig(out / f"figure2_{setting}.png", dpi=120)
     plt.close(fig)
-    summary = {"setting": setting, "panels": panels, "missing": missing}
+    summary = {"setting": setting, "panels": panels, "zero_action": zero_lines,
+               "missing": missing}
     (out / f"figure2_{setting}.json").write_text(json.dumps(summary, indent=1))
     return summary
 
@@ -93,8 +127,11 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--results", type=Path, default=Path("results/paper"),
                    help="folder of paper_tables' <setting>_<task>.json files")
     p.add_argument("--out", type=Path, default=None, help="output folder (default: --results)")
+    p.add_argument("--reference", type=Path,
+                   default=Path("results/reference_policies/reference_policies.json"),
+                   help="reference_policies.py's JSON: the zero-action line for runs without one")
     a = p.parse_args(argv)
-    s = figure2(a.results, a.setting, a.tasks, a.out or a.results)
+    s = figure2(a.results, a.setting, a.tasks, a.out or a.results, a.reference)
     print(f"[figure2] {a.setting}: panels {', '.join(s['panels'])}"
           + (f"; no curves for {', '.join(s['missing'])}" if s["missing"] else ""))
     return s

@@ -91,11 +91,16 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
     rep = json.loads((run_dir / "report.json").read_text())
     cfg = json.loads((run_dir / "config.json").read_text())
     per_seed = rep["final_returns_per_seed"]
+    ev_path = run_dir / "agent" / "evaluation.json"
+    ev = json.loads(ev_path.read_text()) if ev_path.exists() else {}
     record = {
         "commit": git_commit(), "command": "python -m utility_jax.run " + " ".join(argv),
         "device": rep.get("device"), "seeds": seeds, "preset": cfg["preset"],
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
         "agent": per_seed[rep["agent_label"]],
+        # The zero-action policy on the agent's evaluation episodes (a yardstick, not a method).
+        "zero_action": ev.get("zero_action", {}).get("per_seed_eval_return"),
+        "agent_eval_length": ev.get("per_seed_eval_length"),
         "methods": {m: {"label": METHOD_LABELS[m],
                         "final_per_seed": per_seed[rep["method_labels"][m]],
                         "wall_s": rep["stage_wall_s"].get(m),

@@ -34,6 +34,9 @@ def test_cell_is_recorded_skipped_when_done_and_rendered(tmp_path, capsys):
     assert len(run["agent"]) == 2 and all(len(v["final_per_seed"]) == 2
                                           for v in run["methods"].values())
     assert run["commit"] and "--methods sac constraint-only" in run["command"]
+    # The zero-action yardstick and the agent's episode lengths, one per seed, from the run.
+    assert len(run["zero_action"]) == 2 and len(run["agent_eval_length"]) == 2
+    assert all(1 <= n <= 10 for n in run["agent_eval_length"])
     # Each method's improvement curve: its own env steps from 0 (SAC continued's counter minus the
     # agent's steps), one evaluation per chunk and seed; the last point is the final return.
     for m in ("sac", "constraint-only"):
@@ -86,10 +89,14 @@ def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(
                          "rice": {"label": "RICE", "curve": None}}},  # a run from before curves
             {"agent": [4.0, 6.0], "commit": "b",
              "methods": {"utility": {"label": "UTILITY", "curve": curve([[5, 7], [9, 13]])}}},
-            {"agent": [1.0, 1.0], "commit": "c",
+            {"agent": [1.0, 1.0], "commit": "c", "zero_action": [3.0, 5.0],
              "methods": {"sac": {"label": "SAC continued", "curve": curve([[0, 0], [2, 2]])}}}]
     (tmp_path / "delayed_ant.json").write_text(json.dumps({"runs": runs}))
-    s = f2.main(["--results", str(tmp_path), "--tasks", "hopper", "ant"])
+    ref = tmp_path / "reference_policies.json"  # used only where a run recorded no zero action
+    ref.write_text(json.dumps({"episode_length": 100, "tasks": {
+        "ant": {"0.0": {"return_mean": -99.0}}, "hopper": {"0.0": {"return_mean": 97.0}}}}))
+    s = f2.main(["--results", str(tmp_path), "--tasks", "hopper", "ant", "--reference", str(ref)])
+    assert s["zero_action"] == {"ant": {"value": 4.0, "source": "this run's evaluation episodes"}}
     assert s["missing"] == ["hopper"] and list(s["panels"]) == ["ant"]
     ant = s["panels"]["ant"]
     assert set(ant) == {"SAC continued", "UTILITY"}  # RICE recorded no curve
@@ -99,5 +106,11 @@ def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(
     assert ant["UTILITY"]["agent_mean"] == 5.0
     assert (tmp_path / "figure2_delayed.png").stat().st_size > 0
     assert json.loads((tmp_path / "figure2_delayed.json").read_text())["missing"] == ["hopper"]
+    runs[2].pop("zero_action")  # an old run: the line comes from the reference file instead
+    (tmp_path / "delayed_ant.json").write_text(json.dumps({"runs": runs}))
+    s = f2.main(["--results", str(tmp_path), "--tasks", "ant", "--reference", str(ref)])
+    assert s["zero_action"]["ant"] == {"value": -99.0, "source": str(ref)}
+    s = f2.main(["--results", str(tmp_path), "--tasks", "ant", "--reference", str(tmp_path / "x")])
+    assert s["zero_action"] == {}  # no reference file: no line, no error
     with pytest.raises(SystemExit, match="no recorded curves"):
         f2.main(["--results", str(tmp_path), "--setting", "dense"])
