@@ -49,6 +49,11 @@ TABLES = {
 """Rendered tables: setting and method columns (the SAC agent column is always first)."""
 
 
+ZERO_ACTION = "zero action (a = 0)"
+"""Column of the zero-action yardstick (a = 0 every step, on the agent's evaluation episodes):
+shown where a run recorded it; not a method, so it gets no comparison with the agent."""
+
+
 def results_path(out: Path, setting: str, task: str) -> Path:
     """The JSON file that accumulates one (setting, task)."""
     return out / f"{setting}_{task}.json"
@@ -135,6 +140,8 @@ def collect(out: Path) -> dict:
         for r in d["runs"]:
             cont = r["methods"].get("sac", {}).get("final_per_seed")
             cells["SAC agent"] = {"final": r["agent"], "agent": r["agent"]}  # the latest run's
+            if r.get("zero_action"):  # the yardstick, on the same evaluation episodes
+                cells[ZERO_ACTION] = {"final": r["zero_action"], "agent": r["agent"]}
             for v in r["methods"].values():
                 cells[v["label"]] = {"final": v["final_per_seed"], "agent": r["agent"],
                                      "continued": cont, "wall_s": v["wall_s"],
@@ -179,7 +186,8 @@ def render(out: Path) -> str:
         cells = data.get(setting, {})
         if not cells:
             continue
-        cols = ["SAC agent"] + cols
+        has_zero = any(ZERO_ACTION in row for row in cells.values())
+        cols = ["SAC agent"] + ([ZERO_ACTION] if has_zero else []) + cols
         lines += [f"### {title}", "", "| task | " + " | ".join(cols) + " |",
                   "|---" * (len(cols) + 1) + "|"]
         for task, row in sorted(cells.items()):
@@ -189,7 +197,7 @@ def render(out: Path) -> str:
                 if v is None:
                     out_cells.append("—")
                     continue
-                out_cells.append(cell_text(v, is_agent=c == "SAC agent"))
+                out_cells.append(cell_text(v, is_agent=c in ("SAC agent", ZERO_ACTION)))
             lines.append(f"| {task} | " + " | ".join(out_cells) + " |")
         lines.append("")
     # Table 10: wall time of each method's stage relative to SAC continued (same runs).

@@ -114,3 +114,23 @@ def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(
     assert s["zero_action"] == {}  # no reference file: no line, no error
     with pytest.raises(SystemExit, match="no recorded curves"):
         f2.main(["--results", str(tmp_path), "--setting", "dense"])
+
+
+def test_render_shows_the_zero_action_column_only_where_a_run_recorded_it(tmp_path):
+    pt = _load()
+    run = {"agent": [1.0, 3.0], "commit": "a", "device": "cpu", "command": "c",
+           "stage_wall_s": {"sac": 2.0},
+           "methods": {"sac": {"label": "SAC continued", "final_per_seed": [2.0, 4.0],
+                               "wall_s": 2.0}}}
+    f = tmp_path / "delayed_ant.json"
+    f.write_text(json.dumps({"task": "ant", "setting": "delayed", "runs": [run]}))
+    assert pt.ZERO_ACTION not in pt.render(tmp_path)  # an old run: no column
+    f.write_text(json.dumps({"task": "ant", "setting": "delayed",
+                             "runs": [{**run, "zero_action": [80.0, 90.0]}]}))
+    md = pt.render(tmp_path).splitlines()
+    header = next(ln for ln in md if ln.startswith("| task |"))
+    cols = [c.strip() for c in header.strip("|").split("|")]
+    assert cols[:3] == ["task", "SAC agent", pt.ZERO_ACTION]
+    row = next(ln for ln in md if ln.startswith("| ant |"))
+    zero_cell = row.strip("|").split("|")[2]
+    assert zero_cell.strip().startswith("85.0 ± 7.1") and "vs agent" not in zero_cell
