@@ -13,8 +13,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("paper_tables", ROOT / "experiments" / "paper_tables.py")
+def _load(name: str = "paper_tables"):
+    """The script ``experiments/<name>.py`` as a module (experiments/ is not a package)."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -73,16 +74,8 @@ def test_cell_shows_paired_differences_and_drops_a_percentage_of_an_agent_at_zer
     assert pt.cell_text(weak, is_agent=True).count("[") == 1
 
 
-def _load_figure2():
-    spec = importlib.util.spec_from_file_location("figure2_curves",
-                                                  ROOT / "experiments" / "figure2_curves.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(tmp_path):
-    f2 = _load_figure2()
+    f2 = _load("figure2_curves")
     curve = lambda rows: {"env_steps": [10.0, 20.0], "eval_per_seed": rows}  # noqa: E731
     runs = [{"agent": [0.0, 2.0], "commit": "a",
              "methods": {"sac": {"label": "SAC continued", "curve": curve([[1, 2], [3, 4]])},
