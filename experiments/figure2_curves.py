@@ -28,14 +28,12 @@ PAPER_TASKS = ("halfcheetah", "hopper", "walker2d", "ant")
 
 
 def task_curves(data: dict) -> dict:
-    """{label: {"env_steps": [C], "mean": [C], "std": [C], "seeds": S, "agent_mean": float,
-    "zero_action_mean": float | None (that run's)}} from one ``<setting>_<task>.json`` of paper_tables: the
-    last run that recorded each method's curve. The std is the sample std over seeds (ddof=1; 0
-    for one seed), as in the tables."""
+    """{label: {"env_steps": [C], "mean": [C], "std": [C], "seeds": S, "agent_mean": float}} from
+    one ``<setting>_<task>.json`` of paper_tables: the last run that recorded each method's curve.
+    The std is the sample std over seeds (ddof=1; 0 for one seed), as in the tables."""
     out: dict = {}
     for run in data["runs"]:
         agent = float(np.mean(run["agent"]))
-        zero = float(np.mean(run["zero_action"])) if run.get("zero_action") else None
         for m in run["methods"].values():
             c = m.get("curve")
             if not c:
@@ -44,8 +42,7 @@ def task_curves(data: dict) -> dict:
             out[m["label"]] = {
                 "env_steps": list(map(float, c["env_steps"])), "mean": y.mean(0).tolist(),
                 "std": (y.std(0, ddof=1) if y.shape[0] > 1 else np.zeros(y.shape[1])).tolist(),
-                "seeds": int(y.shape[0]), "agent_mean": agent, "zero_action_mean": zero,
-                "commit": run.get("commit")}
+                "seeds": int(y.shape[0]), "agent_mean": agent, "commit": run.get("commit")}
     return out
 
 

@@ -23,34 +23,28 @@ def rollout_stats(task: str, sigmas: list[float], episodes: int, episode_length:
     import jax
     import jax.numpy as jnp
 
+    from utility_jax.agents.common import evaluate_policy
     from utility_jax.envs import make_env
 
     env = make_env(task, delay=0, episode_length=episode_length)
 
     @jax.jit
     def roll(key, sigma):
+        # The agents' own evaluation protocol, with a noisy open-loop policy (sigma 0: a = 0).
         k_reset, k_act = jax.random.split(key)
-        s = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
-
-        def step(c, k):
-            s, ret, alive, length = c
-            a = jnp.clip(sigma * jax.random.normal(k, (episodes, env.action_size)), -1.0, 1.0)
-            s = jax.vmap(env.step)(s, a)
-            ret = ret + alive * s.info["dense_reward"]
-            length = length + alive
-            return (s, ret, alive * (1.0 - s.done), length), None
-
-        z = jnp.zeros(episodes)
-        (_, ret, _, length), _ = jax.lax.scan(step, (s, z, z + 1.0, z),
-                                              jax.random.split(k_act, episode_length))
-        return ret, length
+        noise = lambda obs, k: jnp.clip(  # noqa: E731
+            sigma * jax.random.normal(k, (obs.shape[0], env.action_size)), -1.0, 1.0)
+        return evaluate_policy(env, noise, k_reset, episodes, act_key=k_act)
 
     out = {}
     for sigma in sigmas:
-        ret, length = jax.device_get(roll(jax.random.PRNGKey(seed), jnp.float32(sigma)))
-        out[sigma] = {"return_mean": float(ret.mean()), "return_std": float(ret.std(ddof=1)),
-                      "length_mean": float(length.mean()),
-                      "return_per_step": float(ret.sum() / length.sum())}
+        ev = jax.device_get(roll(jax.random.PRNGKey(seed), jnp.float32(sigma)))
+        n = episodes
+        out[sigma] = {"return_mean": float(ev["eval_return"]),
+                      # evaluate_policy's std is over the n episodes (ddof 0); the sample std here
+                      "return_std": float(ev["eval_return_std"]) * (n / max(n - 1, 1)) ** 0.5,
+                      "length_mean": float(ev["eval_length"]),
+                      "return_per_step": float(ev["eval_return"] / ev["eval_length"])}
     return out
 
 

@@ -268,3 +268,21 @@ def test_evaluation_counts_the_first_episodes_return_and_length(task, length):
         jax.random.PRNGKey(0))
     assert float(ev["eval_length"]) == length
     assert float(ev["eval_return"]) == pytest.approx(length) and float(ev["eval_return_std"]) == 0.0
+
+
+def test_evaluation_of_a_stochastic_policy_draws_one_key_per_step():
+    """evaluate_policy with ``act_key``: ``act(obs, k)`` gets the keys of ``split(act_key, T)``
+    in order. probe_action ends after one step and pays -|a - a_target|^2, so the return is the
+    function of the first key's draw that is computed here by hand."""
+    from utility_jax.agents.common import evaluate_policy
+    from utility_jax.envs.probes import ACTION_TARGET
+
+    env = make_env("probe_action", delay=0, episode_length=5)
+    act = lambda o, k: jax.random.uniform(k, (o.shape[0], 2), minval=-1.0, maxval=1.0)  # noqa: E731
+    run = jax.jit(lambda k: evaluate_policy(env, act, jax.random.PRNGKey(0), 4, act_key=k))
+    a, b = run(jax.random.PRNGKey(1)), run(jax.random.PRNGKey(2))
+    assert float(a["eval_return"]) != float(b["eval_return"])  # the keys reach the policy
+    assert float(a["eval_length"]) == 1.0
+    first = act(jnp.zeros((4, 2)), jax.random.split(jax.random.PRNGKey(1), 5)[0])
+    want = -jnp.sum((first - jnp.asarray(ACTION_TARGET)) ** 2, axis=-1).mean()
+    np.testing.assert_allclose(float(a["eval_return"]), float(want), rtol=1e-5)

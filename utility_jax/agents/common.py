@@ -28,27 +28,31 @@ def transition(env_state: Any, action: jax.Array, next_state: Any) -> Transition
     )
 
 
-def evaluate_policy(env: Any, act: Callable[[jax.Array], jax.Array], key: jax.Array,
-                    episodes: int) -> dict:
+def evaluate_policy(env: Any, act: Callable[..., jax.Array], key: jax.Array, episodes: int,
+                    act_key: jax.Array | None = None) -> dict:
     """Run ``act`` on ``episodes`` fresh episodes (parallel envs) for ``env.episode_length`` steps.
 
     Returns the mean and std of the undiscounted ground-truth (dense) return of the first episode
     of each env (the delayed return equals the dense one, so this is the task's true return), and
     ``eval_length``, the mean length of those episodes (below ``env.episode_length`` when the
-    policy terminates early, e.g. an ant that flips over).
+    policy terminates early, e.g. an ant that flips over). ``key`` draws the initial states.
+    With ``act_key``, ``act(obs, k)`` also gets a fresh key each step (a stochastic policy), from
+    ``jax.random.split(act_key, env.episode_length)``; without it, ``act(obs)``.
     """
     states = jax.vmap(env.reset)(jax.random.split(key, episodes))
+    keys = None if act_key is None else jax.random.split(act_key, env.episode_length)
 
-    def step(carry, _):
+    def step(carry, k):
         state, ret, alive, length = carry
-        state = jax.vmap(env.step)(state, act(state.obs))
+        action = act(state.obs) if k is None else act(state.obs, k)
+        state = jax.vmap(env.step)(state, action)
         ret = ret + alive * state.info["dense_reward"]
         length = length + alive
         alive = alive * (1.0 - state.done)
         return (state, ret, alive, length), None
 
     zeros = jnp.zeros(episodes)
-    (_, ret, _, length), _ = jax.lax.scan(step, (states, zeros, zeros + 1.0, zeros), None,
+    (_, ret, _, length), _ = jax.lax.scan(step, (states, zeros, zeros + 1.0, zeros), keys,
                                           length=env.episode_length)
     return {"eval_return": ret.mean(), "eval_return_std": ret.std(), "eval_length": length.mean()}
 

@@ -1,0 +1,16 @@
+# Shared body of pipeline.sh, baselines.sh and ablation.sh: one paper_tables cell on delayed ant
+# T=100, 3 vmapped seeds, gpu preset, 4 improvement chunks, in the kept run directory
+# /tmp/pw/NAME (resumed, and its agent shared, by a later call on the same warm machine).
+# Copies the log, the accumulated tables and the run directories (without checkpoints) to $OUT.
+# Usage: bash experiments/device/paper_cell.sh LABEL SECONDS NAME METHOD [METHOD ...]
+label=$1 seconds=$2 name=$3
+shift 3
+source experiments/device/setup.sh
+log=/tmp/${label}_log.txt
+timeout "$seconds" python experiments/paper_tables.py --task ant --setting delayed --seeds 3 \
+    --preset gpu --methods "$@" --out /tmp/paper_out --work /tmp/pw --name "$name" --keep -- \
+    --improve-chunks 4 --no-progress 2>&1 | tee -a "$log"
+echo "$label exit: ${PIPESTATUS[0]}"
+cp "$log" "$OUT/"; cp -r /tmp/paper_out "$OUT/paper"
+(cd /tmp/pw && tar czf "$OUT/runs.tgz" --exclude=checkpoints --exclude=explanation_state \
+    --exclude='*.png' --exclude='buffer*' .)
