@@ -3,7 +3,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: install run test test-fast bench lint gridworld
+.PHONY: install run test test-all bench lint gridworld
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -21,13 +21,18 @@ run: install
 TEST_ENV := JAX_PLATFORMS=cpu JAX_DISABLE_MOST_OPTIMIZATIONS=1 \
 	JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.2 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0
 
+# `make test` (CI) runs every test not marked slow; `make test-all` adds the slow ones (the MJX
+# tasks' wrapper checks, the TD3 and PPO mirrors of the SAC baseline tests, the forced-device
+# sharding checks, end-to-end CLI runs). Both run on 2 workers.
+PYTEST := $(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
+
 test: install
 	cache=$$(mktemp -d) && trap 'rm -rf "$$cache"' EXIT && \
-	$(TEST_ENV) JAX_COMPILATION_CACHE_DIR="$$cache" \
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
+	$(TEST_ENV) JAX_COMPILATION_CACHE_DIR="$$cache" $(PYTEST) -m "not slow"
 
-test-fast: install
-	$(TEST_ENV) $(BIN)/python -m pytest -q -m "not slow"
+test-all: install
+	cache=$$(mktemp -d) && trap 'rm -rf "$$cache"' EXIT && \
+	$(TEST_ENV) JAX_COMPILATION_CACHE_DIR="$$cache" $(PYTEST)
 
 bench: install
 	$(BIN)/python benchmarks/sac_throughput.py

@@ -31,6 +31,9 @@ from utility_jax.baselines.lir import PPOMetaBatch, ppo_lookahead_policy
 from utility_jax.baselines.sil import ppo_sil_update, sil_buffer_init, sil_insert
 from utility_jax.envs import make_env
 
+# Full suite only (`make test-all`): PPO mirrors of the SAC baseline tests (about 150 s of CI).
+pytestmark = pytest.mark.slow
+
 ENV = make_env("point_mass", delay=5, episode_length=20)
 AGENT_CFG = PPOConfig(num_envs=4, unroll_length=10, num_minibatches=2, update_epochs=2,
                       iterations_per_chunk=2, total_env_steps=4 * 10 * 2 * 2, eval_episodes=4,

@@ -38,6 +38,9 @@ from utility_jax.checkpoint import restore_checkpoint, save_checkpoint
 from utility_jax.envs import index_state, make_env
 from utility_jax.pipeline import check_methods
 
+# Full suite only (`make test-all`): TD3 mirrors of the SAC baseline tests (about 300 s of CI).
+pytestmark = pytest.mark.slow
+
 ENV = make_env("point_mass", delay=5, episode_length=20)
 AGENT_CFG = TD3Config(num_envs=4, batch_size=32, grad_updates_per_step=2, buffer_size=2048,
                       learning_starts=64, total_env_steps=64 + 4 * 20, steps_per_chunk=20,

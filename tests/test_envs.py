@@ -90,7 +90,10 @@ def _np(tree):
     return jax.tree.map(np.asarray, tree)
 
 
-@pytest.fixture(scope="module", params=TASKS)
+# The MJX tasks run in the full suite (`make test-all`, ~100 s of compile each on CPU); the point
+# mass runs the same wrapper checks in CI.
+@pytest.fixture(scope="module",
+                params=["point_mass", *(pytest.param(t, marks=pytest.mark.slow) for t in TASKS)])
 def data(request):
     """One random-action rollout of a task: (task, initial state, trajectory, final state)."""
     task = request.param
@@ -129,7 +132,6 @@ def _check_delayed_matches_dense(reward, dense, done, final_acc, delay):
     )
 
 
-@pytest.mark.slow
 def test_delayed_return_equals_dense_return(data):
     task, _, tr, final = data
     for e in range(N_ENVS):
@@ -161,7 +163,6 @@ def test_hopper_terminates_early_and_pays_at_termination():
     assert np.all(tr["delay_acc"][mid_block] == 0.0)
 
 
-@pytest.mark.slow
 def test_episode_flags_and_stats(data):
     task, _, tr, _ = data
     for e in range(N_ENVS):
@@ -189,7 +190,6 @@ def test_episode_flags_and_stats(data):
             assert tr["episodes_done"][t, e] == n_done
 
 
-@pytest.mark.slow
 def test_auto_reset_fresh_states_and_next_obs(data):
     task, s0, tr, _ = data
     for e in range(N_ENVS):

@@ -51,7 +51,8 @@ def _lemma2_setup(lam):
     return mdp, r_hat, theta, reward_of_theta, c, sol, exact
 
 
-@pytest.mark.parametrize("lam", [0.0, 0.7])
+# lam = 0 (no C_pi term) runs in the full suite only: the CI case lam > 0 exercises every term.
+@pytest.mark.parametrize("lam", [pytest.param(0.0, marks=pytest.mark.slow), 0.7])
 def test_surrogate_fed_exact_advantages_reproduces_lemma2(lam):
     with jax.enable_x64(True):
         mdp, r_hat, theta, reward_of_theta, c, sol, exact = _lemma2_setup(lam)
@@ -170,6 +171,7 @@ def test_monte_carlo_jc_is_unbiased_and_skips_the_partial_first_episode():
     np.testing.assert_allclose(np.asarray(m["jc_mc"]), exact, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_slack_constraint_keeps_lambda_at_zero():
     _, _, _, m = _run("utility", budget=1e6, jc_estimator="critic")
     assert np.all(np.asarray(m["lambda"]) == 0.0) and np.all(np.asarray(m["kappa"]) == 0.0)
@@ -184,6 +186,7 @@ def test_shaping_only_has_no_constraint_and_learns_theta():
     assert any(changed)
 
 
+@pytest.mark.slow
 def test_shaping_without_diff_ignores_r_hat():
     imp, _, st, _ = _run("shaping_no_diff", budget=0.0)
     r = jnp.linspace(-1, 1, 5)

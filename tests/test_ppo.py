@@ -145,6 +145,7 @@ def test_ppo_learns_point_mass():
     assert np.all(np.asarray(m["env_steps"]) == 32 * 25 * 10 * np.arange(1, 3))
 
 
+@pytest.mark.slow
 def test_seed_alone_equals_seed_in_vmapped_sweep():
     env = make_env("point_mass", delay=5, episode_length=10)
     ppo = PPO(_cfg(), env)

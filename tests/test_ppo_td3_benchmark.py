@@ -7,7 +7,10 @@ import json
 import math
 from pathlib import Path
 
+import pytest
 
+
+@pytest.mark.slow
 def test_ppo_td3_benchmark_tiny_on_point_mass(tmp_path):
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "ppo_td3_throughput.py"
     spec = importlib.util.spec_from_file_location("ppo_td3_throughput", path)

@@ -24,8 +24,11 @@ def _final_state(run_dir, stage="agent"):
     return ckpt.name, {k: np.asarray(v) for k, v in raw.items()}
 
 
-def test_run_writes_run_directory(tmp_path):
-    d = run.main(TINY + ["--out", str(tmp_path), "--name", "a", "--seeds", "2"])
+def test_run_writes_run_directory_and_kill_and_resume_equals_uninterrupted(tmp_path):
+    # One configuration for both halves, so that the cut and resumed runs reuse the compiled
+    # programs of the full one.
+    args = TINY + ["--out", str(tmp_path), "--seeds", "2"]
+    d = run.main(args + ["--name", "full"])
     cfg = json.loads((d / "config.json").read_text())
     assert cfg["task"] == "point_mass" and cfg["seeds"] == 2 and cfg["preset"] == "tiny"
     assert cfg["demo_policy"] == "deterministic"
@@ -35,18 +38,16 @@ def test_run_writes_run_directory(tmp_path):
     assert len(ev["per_seed_eval_return"]) == 2
     assert "agent (SAC) ground-truth return" in (d / "report.md").read_text()
 
-
-def test_kill_and_resume_equals_uninterrupted(tmp_path):
-    full = run.main(TINY + ["--out", str(tmp_path), "--name", "full"])
-    cut = run.main(TINY + ["--out", str(tmp_path), "--name", "cut", "--stop-after-chunks", "1"])
+    cut = run.main(args + ["--name", "cut", "--stop-after-chunks", "1"])
     assert not (cut / "agent" / "evaluation.json").exists()
     run.main(["--resume", str(cut), "--no-progress"])
     # The resumed run is still an --agent-only run: no explanation or improvement stage.
     assert not (cut / "explain").exists() and "--agent-only" in (cut / "report.md").read_text()
-    name_a, a = _final_state(full)
+    name_a, a = _final_state(d)
     name_b, b = _final_state(cut)
     assert name_a == name_b
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    assert (cut / "agent" / "metrics.jsonl").read_text() == (d / "agent" / "metrics.jsonl").read_text()
 
 
 def test_unknown_task_lists_known_tasks(tmp_path):

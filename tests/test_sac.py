@@ -173,11 +173,12 @@ def test_missing_and_corrupt_checkpoints_raise(tmp_path):
 
 
 def test_resume_with_other_seeds_raises(tmp_path):
+    # test_chunk_traced_once_per_stage's configuration and seeds: its programs are reused.
     env = make_env("point_mass", delay=5, episode_length=10)
-    sac = SAC(_cfg(steps_per_chunk=5, total_env_steps=64 + 4 * 5 * 2), env)
-    run_sac(sac, tmp_path, seeds=1, stop_after_chunks=1, progress=False)
+    sac = SAC(_cfg(steps_per_chunk=5, total_env_steps=64 + 4 * 5 * 4), env)
+    run_sac(sac, tmp_path, seeds=2, stop_after_chunks=1, progress=False)
     with pytest.raises(CheckpointError, match="same seeds"):
-        run_sac(sac, tmp_path, seeds=2, progress=False)
+        run_sac(sac, tmp_path, seeds=3, progress=False)
 
 
 def test_reward_fn_is_applied_at_sample_time():

@@ -16,6 +16,10 @@ import pytest
 
 from utility_jax.sharding import seed_mesh
 
+# Full suite only (`make test-all`): the forced-device subprocesses compile each sweep three
+# times (about 220 s of CI).
+pytestmark = pytest.mark.slow
+
 CHECKS = textwrap.dedent(r"""
     import json, shutil, sys
     from pathlib import Path
