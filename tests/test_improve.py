@@ -141,30 +141,32 @@ def _run(variant, budget, traces=None, **kw):
     return imp, st0, st, m
 
 
-def test_constraint_only_leaves_r_theta_equal_r_and_lambda_rises():
-    imp, st0, st, m = _run("constraint_only", budget=0.0)
+def _constant_cost(p, obs, act):
+    return jnp.ones(obs.shape[:-1]) * p
+
+
+def test_constraint_only_keeps_r_theta_equal_r_lambda_rises_and_monte_carlo_jc_is_unbiased():
+    # Constant cost 1 and no termination: every full episode costs sum_{t<10} gamma^t exactly.
+    global CTX
+    CTX = CTX or _ctx()
+    imp = Improver(ImproveConfig(sac=SCFG, variant="constraint_only", eval_critic_hidden=(16, 16)),
+                   ENV, _rhat, _constant_cost)
+    hp = ImproveHParams(budget=0.0, dual_lr=1.0)
+    st0 = jax.jit(imp.init)(jax.random.PRNGKey(1), hp, CTX)
+    st, m = jax.jit(imp.train)(jax.random.PRNGKey(1), hp, CTX)
+    # constraint only: theta never moves and r_theta = r.
     assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(st0.theta),
                                                      jax.tree_util.tree_leaves(st.theta),
                                                      strict=True))
     r = jnp.linspace(-1, 1, 5)
     np.testing.assert_array_equal(imp.shaped_reward(st.theta, r, r + 3.0), r)
-    # Budget 0 with a cost visited on half the box: J_c > b, so lambda keeps rising.
+    # Budget 0 under a cost paid at every step: J_c > b, so lambda keeps rising.
     lam = np.asarray(m["lambda"])
     assert lam[0] > 0 and np.all(np.diff(lam) > 0), lam
-
-
-def test_monte_carlo_jc_is_unbiased_and_skips_the_partial_first_episode():
-    # Constant cost 1 and no termination: every full episode costs sum_{t<10} gamma^t exactly.
-    # The pi_hat warm-up (8 vector steps) stops mid-episode, so the first episode of the stage
-    # is partial: it must not count, and the EMA must not be pulled towards its 0 start.
-    global CTX
-    CTX = CTX or _ctx()
-    imp = Improver(ImproveConfig(sac=SCFG, variant="constraint_only", eval_critic_hidden=(16, 16)),
-                   ENV, _rhat, lambda p, obs, act: jnp.ones(obs.shape[:-1]) * p)
-    hp = ImproveHParams(budget=0.0, dual_lr=1.0)
-    st0 = jax.jit(imp.init)(jax.random.PRNGKey(1), hp, CTX)
+    # Monte-Carlo J_c: the pi_hat warm-up (8 vector steps) stops mid-episode, so the first episode
+    # of the stage is partial: it must not count, and the EMA must not be pulled towards its 0
+    # start.
     assert float(st0.trace.full.max()) == 0.0  # all envs are mid-episode after the warm-up
-    st, m = jax.jit(imp.train)(jax.random.PRNGKey(1), hp, CTX)
     exact = sum(SCFG.discount ** t for t in range(10))
     assert float(st.jc_mc_weight) > 0.9
     np.testing.assert_allclose(float(st.jc_mc), exact, rtol=1e-5)
