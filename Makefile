@@ -23,16 +23,16 @@ TEST_ENV := JAX_PLATFORMS=cpu JAX_DISABLE_MOST_OPTIMIZATIONS=1 \
 
 # `make test` (CI) runs every test not marked slow; `make test-all` adds the slow ones (the MJX
 # tasks' wrapper checks, the TD3 and PPO mirrors of the SAC baseline tests, the forced-device
-# sharding checks, end-to-end CLI runs). Both run on 2 workers.
-PYTEST := $(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
+# sharding checks, end-to-end CLI runs), each with a fresh cache, on 2 workers.
+RUN_TESTS := cache=$$(mktemp -d) && trap 'rm -rf "$$cache"' EXIT && \
+	$(TEST_ENV) JAX_COMPILATION_CACHE_DIR="$$cache" \
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=15
 
 test: install
-	cache=$$(mktemp -d) && trap 'rm -rf "$$cache"' EXIT && \
-	$(TEST_ENV) JAX_COMPILATION_CACHE_DIR="$$cache" $(PYTEST) -m "not slow"
+	$(RUN_TESTS) -m "not slow"
 
 test-all: install
-	cache=$$(mktemp -d) && trap 'rm -rf "$$cache"' EXIT && \
-	$(TEST_ENV) JAX_COMPILATION_CACHE_DIR="$$cache" $(PYTEST)
+	$(RUN_TESTS)
 
 bench: install
 	$(BIN)/python benchmarks/sac_throughput.py
