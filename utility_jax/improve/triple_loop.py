@@ -245,20 +245,24 @@ class Improver:
     cost_apply: Callable[[Any, jax.Array, jax.Array], jax.Array] = _zero_fn
     """c(params, obs[B,O], action[B,A]) -> [B] in [0, c_max]."""
     trace_hook: Callable[[str], None] | None = None
+    """Called with "init" / "chunk" each time that program is traced (tests count retraces)."""
 
     # ---- pieces ------------------------------------------------------------------------------
     @property
     def nets(self):
+        """The inner SAC's actor and twin critics, sized as the agent's (``cfg.sac``)."""
         s = self.cfg.sac
         return make_nets(self.env.observation_size, self.env.action_size, s.hidden, s.discount,
                          s.tau, s.target_entropy)
 
     @property
     def shaping_net(self) -> ShapingNet:
+        """The network of r_theta(r, r - r_hat) (``improve.shaping``)."""
         return ShapingNet(self.cfg.shaping_hidden)
 
     @property
     def eval_net(self) -> MLP:
+        """The policy critics Q_r and Q_c (one scalar output each; stacked, see `_eval_critic_updates`)."""
         return MLP(self.cfg.eval_critic_hidden, 1)
 
     @property
