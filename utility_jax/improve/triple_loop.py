@@ -234,6 +234,12 @@ def _zero_fn(params, obs, action):
     return jnp.zeros(obs.shape[:-1], obs.dtype)
 
 
+def _precomputed_reward(reward, obs, action, next_obs, r):
+    """A reward_fn whose reward_params are the batch's rewards, already computed."""
+    del obs, action, next_obs, r
+    return reward
+
+
 @dataclasses.dataclass(frozen=True)
 class Improver:
     """UTILITY's triple loop bound to a config, an env, and the explanation's r_hat and cost."""
@@ -287,8 +293,13 @@ class Improver:
     def train_reward(self, rp, obs, action, next_obs, r):
         """reward_fn of the inner SAC: r_theta(r, r - r_hat) - lambda c (appendix C, eq. 4)."""
         theta, lam, ctx = rp
+        return self._reward_and_cost(theta, lam, ctx, obs, action, r)[0]
+
+    def _reward_and_cost(self, theta, lam, ctx, obs, action, r):
+        """(r_theta - lambda c, c): one evaluation of c serves the inner SAC's reward and Q_c."""
+        c = self.cost(ctx, obs, action)
         r_hat = self.r_hat_apply(ctx.r_hat, obs, action)
-        return self.shaped_reward(theta, r, r_hat) - lam * self.cost(ctx, obs, action)
+        return self.shaped_reward(theta, r, r_hat) - lam * c, c
 
     def _sample_actions(self, actor, obs, key):
         keys = jax.random.split(key, self.cfg.adv_samples)
@@ -358,28 +369,28 @@ class Improver:
         def body(st, k):
             k_b, k_n, k_q = jax.random.split(k, 3)
             batch = buffer_sample(st.buffer, k_b, self.cfg.sac.batch_size)
-            reward = hp.sac.reward_scale * self.train_reward((st.theta, st.lam, ctx), batch.obs,
-                                                             batch.action, batch.next_obs,
-                                                             batch.reward)
+            reward, cost = self._reward_and_cost(st.theta, st.lam, ctx, batch.obs, batch.action,
+                                                 batch.reward)
+            reward = hp.sac.reward_scale * reward
             g = jax.grad(lambda c: critic_loss(c, st.sac, nets, batch, reward, k_q)[0])(st.sac.critic)
             upd, c_opt = injected_adam(hp.sac.critic_lr).update(g, st.sac_opt.critic, st.sac.critic)
             critic = optax.apply_updates(st.sac.critic, upd)
             target = optax.incremental_update(critic, st.sac.target_critic, nets.tau)
-            q = self._eval_critic_updates(st, hp, ctx, batch, k_n)
+            q = self._eval_critic_updates(st, hp, batch, cost, k_n)
             return st._replace(sac=st.sac._replace(critic=critic, target_critic=target),
                                sac_opt=st.sac_opt._replace(critic=c_opt), q=q), None
 
         st, _ = jax.lax.scan(body, st, jax.random.split(key, self.cfg.critic_warmup_updates))
         return st
 
-    def _eval_critic_updates(self, st: ImproveState, hp, ctx, batch: Transition, key):
-        """One expected-SARSA step of each policy critic (Q_r on r; Q_c on c if constrained),
-        vmapped over the stacked critics; returns the stacked critics."""
+    def _eval_critic_updates(self, st: ImproveState, hp, batch: Transition, cost, key):
+        """One expected-SARSA step of each policy critic (Q_r on r; Q_c on `cost`, the batch's
+        c(s, a), if constrained), vmapped over the stacked critics; returns the stacked critics."""
         next_a = self._sample_actions(st.sac.actor, batch.next_obs, key)
         g, tau = self.cfg.sac.discount, self.cfg.sac.tau
         signals = [batch.reward]
         if self.cfg.constrained:
-            signals.append(self.cost(ctx, batch.obs, batch.action))
+            signals.append(cost)
 
         def update(crit, signal):
             return eval_critic_update(self.eval_net, crit, batch.obs, batch.action, signal,
@@ -435,14 +446,16 @@ class Improver:
     def _inner(self, st: ImproveState, hp: ImproveHParams, ctx, lam, key):
         """n_inner x G constrained-SAC updates (reward r_theta - lam c) + Q_r, Q_c TD updates."""
         nets = self.nets
-        rp = (st.theta, lam, ctx)
 
         def body(st, k):
             k_b, k_u, k_e = jax.random.split(k, 3)
             batch = buffer_sample(st.buffer, k_b, self.cfg.sac.batch_size)
+            reward, cost = self._reward_and_cost(st.theta, lam, ctx, batch.obs, batch.action,
+                                                 batch.reward)
+            # The SAC core's reward_fn hook, fed the reward computed above (with its cost).
             sac, sac_opt, m = sac_update(nets, st.sac, st.sac_opt, batch, k_u, hp.sac,
-                                         self.train_reward, rp)
-            q = self._eval_critic_updates(st, hp, ctx, batch, k_e)
+                                         _precomputed_reward, reward)
+            q = self._eval_critic_updates(st, hp, batch, cost, k_e)
             return st._replace(sac=sac, sac_opt=sac_opt, q=q), m
 
         n = self.cfg.n_inner * self.cfg.sac.grad_updates_per_step
