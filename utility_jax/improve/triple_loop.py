@@ -290,13 +290,9 @@ class Improver:
             return jnp.zeros(obs.shape[:-1], obs.dtype)
         return self.cost_apply(ctx.cost, obs, action)
 
-    def train_reward(self, rp, obs, action, next_obs, r):
-        """reward_fn of the inner SAC: r_theta(r, r - r_hat) - lambda c (appendix C, eq. 4)."""
-        theta, lam, ctx = rp
-        return self._reward_and_cost(theta, lam, ctx, obs, action, r)[0]
-
-    def _reward_and_cost(self, theta, lam, ctx, obs, action, r):
-        """(r_theta - lambda c, c): one evaluation of c serves the inner SAC's reward and Q_c."""
+    def reward_and_cost(self, theta, lam, ctx, obs, action, r):
+        """(r_theta(r, r - r_hat) - lambda c, c) on a batch: the inner SAC's reward (appendix C,
+        eq. 4) and the cost Q_c learns, from one evaluation of c."""
         c = self.cost(ctx, obs, action)
         r_hat = self.r_hat_apply(ctx.r_hat, obs, action)
         return self.shaped_reward(theta, r, r_hat) - lam * c, c
@@ -369,7 +365,7 @@ class Improver:
         def body(st, k):
             k_b, k_n, k_q = jax.random.split(k, 3)
             batch = buffer_sample(st.buffer, k_b, self.cfg.sac.batch_size)
-            reward, cost = self._reward_and_cost(st.theta, st.lam, ctx, batch.obs, batch.action,
+            reward, cost = self.reward_and_cost(st.theta, st.lam, ctx, batch.obs, batch.action,
                                                  batch.reward)
             reward = hp.sac.reward_scale * reward
             g = jax.grad(lambda c: critic_loss(c, st.sac, nets, batch, reward, k_q)[0])(st.sac.critic)
@@ -450,7 +446,7 @@ class Improver:
         def body(st, k):
             k_b, k_u, k_e = jax.random.split(k, 3)
             batch = buffer_sample(st.buffer, k_b, self.cfg.sac.batch_size)
-            reward, cost = self._reward_and_cost(st.theta, lam, ctx, batch.obs, batch.action,
+            reward, cost = self.reward_and_cost(st.theta, lam, ctx, batch.obs, batch.action,
                                                  batch.reward)
             # The SAC core's reward_fn hook, fed the reward computed above (with its cost).
             sac, sac_opt, m = sac_update(nets, st.sac, st.sac_opt, batch, k_u, hp.sac,
