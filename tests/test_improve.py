@@ -59,23 +59,26 @@ def test_surrogate_fed_exact_advantages_reproduces_lemma2(lam):
         pi = jnp.exp(sol.logpi)
         horizon = 60  # gamma^60 = 1.5e-6: truncation bias far below the Monte-Carlo error
         traj = T.sample_trajectories(jax.random.PRNGKey(7), mdp, pi, 40_000, horizon)
-        s, a = traj.states, traj.actions
-        adv_r = T.advantage(mdp, pi, mdp.r)
-        adv_c = T.advantage(mdp, pi, c)
-        batch = SurrogateBatch(
-            r=mdp.r[s, a], r_hat=r_hat[s, a], cost=c[s, a],
-            disc=jnp.broadcast_to(mdp.gamma ** jnp.arange(horizon), s.shape),
-            lam_r=jnp.cumsum(adv_r[s, a], axis=1), lam_c=jnp.cumsum(adv_c[s, a], axis=1))
-        kappa = kappa_from_terms(*kappa_terms(batch), lam)
-        g = surrogate_hypergradient(reward_of_theta, theta, batch, kappa, alpha=1.0)
-        # The estimator's mean over steps is E[sum_k ...] / T.
-        g = jax.flatten_util.ravel_pytree(g)[0] * horizon
+
+        @jax.jit  # one program for the batch and both estimates: eager ops on 2.4M steps are slow
+        def estimates(s, a):
+            adv_r = T.advantage(mdp, pi, mdp.r)
+            adv_c = T.advantage(mdp, pi, c)
+            batch = SurrogateBatch(
+                r=mdp.r[s, a], r_hat=r_hat[s, a], cost=c[s, a],
+                disc=jnp.broadcast_to(mdp.gamma ** jnp.arange(horizon), s.shape),
+                lam_r=jnp.cumsum(adv_r[s, a], axis=1), lam_c=jnp.cumsum(adv_c[s, a], axis=1))
+            kappa = kappa_from_terms(*kappa_terms(batch), lam)
+            # The estimator's mean over steps is E[sum_k ...] / T.
+            flat = lambda k: jax.flatten_util.ravel_pytree(
+                surrogate_hypergradient(reward_of_theta, theta, batch, k, alpha=1.0))[0] * horizon
+            return flat(kappa), flat(0.0)
+
+        g, g0 = estimates(traj.states, traj.actions)
         ref = jax.flatten_util.ravel_pytree(exact)[0]
         rel = float(jnp.linalg.norm(g - ref) / jnp.linalg.norm(ref))
         assert rel < 0.05, rel
         if lam > 0:  # the C_pi term matters: dropping kappa gives a clearly different gradient
-            g0 = surrogate_hypergradient(reward_of_theta, theta, batch, 0.0, alpha=1.0)
-            g0 = jax.flatten_util.ravel_pytree(g0)[0] * horizon
             assert float(jnp.linalg.norm(g0 - ref) / jnp.linalg.norm(ref)) > 3 * rel
 
 
