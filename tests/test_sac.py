@@ -117,9 +117,13 @@ def test_seed_alone_equals_seed_in_vmapped_sweep():
     np.testing.assert_allclose(sweep_m["eval_return"][1], alone_m["eval_return"], rtol=1e-4)
 
 
+# One configuration for the resume, tracing and seed-mismatch tests, so that they share compiles.
+RESUME_CFG = _cfg(steps_per_chunk=10, total_env_steps=64 + 4 * 10 * 4)
+
+
 def test_resume_after_interruption_is_bit_identical(tmp_path):
     env = make_env("point_mass", delay=5, episode_length=10)
-    sac = SAC(_cfg(steps_per_chunk=10, total_env_steps=64 + 4 * 10 * 4), env)
+    sac = SAC(RESUME_CFG, env)
     full, _, _ = run_sac(sac, tmp_path / "full", seeds=2, progress=False)
     # Interrupted after 1 of 4 chunks, then resumed (a fresh SAC object, as a new process would).
     run_sac(sac, tmp_path / "cut", seeds=2, stop_after_chunks=1, progress=False)
@@ -135,8 +139,7 @@ def test_resume_after_interruption_is_bit_identical(tmp_path):
 def test_chunk_traced_once_per_stage(tmp_path):
     traces = []
     env = make_env("point_mass", delay=5, episode_length=10)
-    sac = SAC(_cfg(steps_per_chunk=5, total_env_steps=64 + 4 * 5 * 4), env,
-              trace_hook=traces.append)
+    sac = SAC(RESUME_CFG, env, trace_hook=traces.append)
     run_sac(sac, tmp_path, seeds=2, progress=False)
     assert traces.count("chunk") == 1 and traces.count("init") == 1
 
@@ -173,9 +176,9 @@ def test_missing_and_corrupt_checkpoints_raise(tmp_path):
 
 
 def test_resume_with_other_seeds_raises(tmp_path):
-    # test_chunk_traced_once_per_stage's configuration and seeds: its programs are reused.
+    # RESUME_CFG and 2 seeds, as in the resume test: its compiled programs are reused.
     env = make_env("point_mass", delay=5, episode_length=10)
-    sac = SAC(_cfg(steps_per_chunk=5, total_env_steps=64 + 4 * 5 * 4), env)
+    sac = SAC(RESUME_CFG, env)
     run_sac(sac, tmp_path, seeds=2, stop_after_chunks=1, progress=False)
     with pytest.raises(CheckpointError, match="same seeds"):
         run_sac(sac, tmp_path, seeds=3, progress=False)
