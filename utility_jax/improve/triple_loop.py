@@ -366,7 +366,7 @@ class Improver:
             k_b, k_n, k_q = jax.random.split(k, 3)
             batch = buffer_sample(st.buffer, k_b, self.cfg.sac.batch_size)
             reward, cost = self.reward_and_cost(st.theta, st.lam, ctx, batch.obs, batch.action,
-                                                 batch.reward)
+                                                batch.reward)
             reward = hp.sac.reward_scale * reward
             g = jax.grad(lambda c: critic_loss(c, st.sac, nets, batch, reward, k_q)[0])(st.sac.critic)
             upd, c_opt = injected_adam(hp.sac.critic_lr).update(g, st.sac_opt.critic, st.sac.critic)
@@ -447,7 +447,7 @@ class Improver:
             k_b, k_u, k_e = jax.random.split(k, 3)
             batch = buffer_sample(st.buffer, k_b, self.cfg.sac.batch_size)
             reward, cost = self.reward_and_cost(st.theta, lam, ctx, batch.obs, batch.action,
-                                                 batch.reward)
+                                                batch.reward)
             # The SAC core's reward_fn hook, fed the reward computed above (with its cost).
             sac, sac_opt, m = sac_update(nets, st.sac, st.sac_opt, batch, k_u, hp.sac,
                                          _precomputed_reward, reward)
