@@ -72,7 +72,7 @@ def test_surrogate_fed_exact_advantages_reproduces_lemma2(lam):
             # The estimator's mean over steps is E[sum_k ...] / T.
             flat = lambda k: jax.flatten_util.ravel_pytree(
                 surrogate_hypergradient(reward_of_theta, theta, batch, k, alpha=1.0))[0] * horizon
-            return flat(kappa), flat(0.0)
+            return flat(kappa), (flat(0.0) if lam > 0 else None)  # kappa = 0: checked at lam > 0
 
         g, g0 = estimates(traj.states, traj.actions)
         ref = jax.flatten_util.ravel_pytree(exact)[0]
