@@ -3,7 +3,8 @@
 For each setting (delayed reward, delay=20; dense, delay=0) on a task with T=100, trains SAC as
 one compiled program (``jax.vmap(SAC.train)`` over seeds) and records the deterministic
 ground-truth evaluation return after every chunk. Writes ``<out>/sac_<task>_<setting>.json`` and a
-PNG of the curves; settings whose JSON already exists are skipped (resumable across calls).
+PNG of the curves; settings whose JSON already exists are skipped (resumable across calls), and
+their plateau statistics are printed, so running it on a results folder re-plots and summarises.
 
     python experiments/baseline_curves.py --task ant --seeds 5 --env-steps 2000000 --out results/baseline
 """
@@ -19,6 +20,28 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+
+def tail_stats(eval_return, env_steps, frac: float = 0.25) -> dict:
+    """Plateau statistics of a ``[seed][chunk]`` curve over its last ``frac`` of chunks.
+
+    ``tail_mean``/``tail_std``: the mean over seeds of each seed's tail-average return, and the
+    sample std (ddof = 1) across seeds. ``tail_slope_per_1m``: least-squares slope of the
+    seed-mean curve over the tail, in return per million env steps; near zero on a plateau.
+    """
+    y = np.asarray(eval_return, dtype=float)
+    x = np.asarray(env_steps, dtype=float)
+    if y.shape[1] < 2:
+        raise ValueError(f"need at least 2 chunks for tail statistics, got {y.shape[1]}")
+    k = min(max(2, int(round(frac * y.shape[1]))), y.shape[1])
+    per_seed = y[:, -k:].mean(axis=1)
+    slope = np.polyfit(x[-k:], y.mean(axis=0)[-k:], 1)[0]
+    return {
+        "tail_chunks": k, "tail_from_env_steps": int(x[-k]),
+        "tail_mean": float(per_seed.mean()),
+        "tail_std": float(per_seed.std(ddof=1)) if len(per_seed) > 1 else 0.0,
+        "tail_slope_per_1m": float(slope * 1e6),
+    }
 
 
 def run_setting(task, delay, seeds, env_steps, preset, out: Path) -> dict:
@@ -70,6 +93,8 @@ def run_setting(task, delay, seeds, env_steps, preset, out: Path) -> dict:
             "final_eval_length_mean": float(m["eval_length"][:, -1].mean()),
             "best_eval_mean": float(m["eval_return"].mean(0).max()),
         }
+        if i >= 1:
+            res.update(tail_stats(m["eval_return"], m["env_steps"][0]))
         (out / f"{name}.partial.json").write_text(json.dumps(res, indent=1))
         print(f"[{name}] chunk {i + 1}/{cfg.num_chunks} env steps {res['env_steps'][-1]} "
               f"eval {final.mean():.1f} ± {res['final_eval_std']:.1f}, episode length "
@@ -93,11 +118,12 @@ def plot(out: Path, task: str):
         x = np.asarray(r["env_steps"])
         y = np.asarray(r["eval_return"])
         label = "dense" if r["delay"] == 0 else f"delayed ({r['delay']})"
+        sd = y.std(0, ddof=1) if y.shape[0] > 1 else np.zeros(y.shape[1])  # as in the JSON
         ax.plot(x, y.mean(0), label=f"{label}, {len(r['seeds'])} seeds")
-        ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), alpha=0.25)
+        ax.fill_between(x, y.mean(0) - sd, y.mean(0) + sd, alpha=0.25)
     ax.set_xlabel("env steps")
     ax.set_ylabel("ground-truth return (T=100, deterministic eval)")
-    ax.set_title(f"SAC on {task} (MJX), mean ± std over seeds")
+    ax.set_title(f"SAC on {task} (MJX), mean ± sample std over seeds")
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / f"sac_{task}_curves.png", dpi=120)
@@ -114,11 +140,17 @@ def main():
     a = p.parse_args()
     for delay in a.settings:
         name = f"sac_{a.task}_{'dense' if delay == 0 else f'delay{delay}'}.json"
-        if (a.out / name).exists():
-            print(f"skip {name} (exists)")
+        if (a.out / name).exists():  # done: report its plateau statistics, then re-plot below
+            r = json.loads((a.out / name).read_text())
+            t = tail_stats(r["eval_return"], r["env_steps"])
+            print(f"skip {name} (exists): final {r['final_eval_mean']:.1f} ± "
+                  f"{r['final_eval_std']:.1f}, last {t['tail_chunks']} chunks {t['tail_mean']:.1f}"
+                  f" ± {t['tail_std']:.1f} (slope {t['tail_slope_per_1m']:.1f} per 1M steps)")
             continue
         r = run_setting(a.task, delay, a.seeds, a.env_steps, a.preset, a.out)
-        print(f"{name}: final {r['final_eval_mean']:.1f} ± {r['final_eval_std']:.1f}, best mean "
+        print(f"{name}: final {r['final_eval_mean']:.1f} ± {r['final_eval_std']:.1f}, last "
+              f"{r['tail_chunks']} chunks {r['tail_mean']:.1f} ± {r['tail_std']:.1f} (slope "
+              f"{r['tail_slope_per_1m']:.1f} per 1M steps), best mean "
               f"{r['best_eval_mean']:.1f}, compile {r['compile_s']:.0f}s, run {r['wall_s']:.0f}s, "
               f"{r['env_steps_per_s_total']:.0f} env steps/s total", flush=True)
     try:

@@ -1,0 +1,41 @@
+"""experiments/baseline_curves.py: the plateau statistics recover a known tail mean, spread and
+slope, and refuse a curve too short to have a tail."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("baseline_curves",
+                                                  ROOT / "experiments" / "baseline_curves.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_tail_stats_recover_slope_mean_and_seed_spread():
+    bc = _load()
+    steps = np.arange(1, 41) * 50_000                        # 40 chunks, 50k env steps each
+    offsets = np.array([-2.0, -1.0, 0.0, 1.0, 2.0])          # seed-to-seed spread, std = 1.58
+    ramp = 30.0 * steps / 1e6                                # 30 return per 1M env steps
+    curves = ramp[None, :] + offsets[:, None]
+    t = bc.tail_stats(curves, steps)
+    assert t["tail_chunks"] == 10 and t["tail_from_env_steps"] == int(steps[-10])
+    np.testing.assert_allclose(t["tail_slope_per_1m"], 30.0, rtol=1e-6)
+    np.testing.assert_allclose(t["tail_mean"], ramp[-10:].mean(), rtol=1e-9)
+    np.testing.assert_allclose(t["tail_std"], offsets.std(ddof=1), rtol=1e-9)
+    flat = bc.tail_stats(np.ones((3, 8)) * 5.0, steps[:8])   # a plateau: zero slope, zero spread
+    assert abs(flat["tail_slope_per_1m"]) < 1e-9 and flat["tail_std"] == 0.0
+
+
+def test_tail_stats_need_two_chunks():
+    bc = _load()
+    with pytest.raises(ValueError, match="at least 2 chunks"):
+        bc.tail_stats(np.zeros((5, 1)), np.array([61440]))
