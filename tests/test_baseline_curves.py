@@ -3,25 +3,13 @@ slope, and refuse a curve too short to have a tail."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("baseline_curves",
-                                                  ROOT / "experiments" / "baseline_curves.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from experiment_scripts import load_experiment
 
 
 def test_tail_stats_recover_slope_mean_and_seed_spread():
-    bc = _load()
+    bc = load_experiment("baseline_curves")
     steps = np.arange(1, 41) * 50_000                        # 40 chunks, 50k env steps each
     offsets = np.array([-2.0, -1.0, 0.0, 1.0, 2.0])          # seed-to-seed spread, std = 1.58
     ramp = 30.0 * steps / 1e6                                # 30 return per 1M env steps
@@ -36,6 +24,6 @@ def test_tail_stats_recover_slope_mean_and_seed_spread():
 
 
 def test_tail_stats_need_two_chunks():
-    bc = _load()
+    bc = load_experiment("baseline_curves")
     with pytest.raises(ValueError, match="at least 2 chunks"):
         bc.tail_stats(np.zeros((5, 1)), np.array([61440]))

@@ -2,24 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("hypergradient_snr",
-                                                  ROOT / "experiments" / "hypergradient_snr.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from experiment_scripts import load_experiment
 
 
 def test_snr_stats_recover_known_signal_and_noise():
-    snr = _load()
+    snr = load_experiment("hypergradient_snr")
     rng = np.random.default_rng(0)
     n, d = 4000, 50
     mu = np.zeros(d)
@@ -39,6 +27,6 @@ def test_snr_stats_recover_known_signal_and_noise():
 
 
 def test_flat_concatenates_batched_leaves():
-    snr = _load()
+    snr = load_experiment("hypergradient_snr")
     tree = {"a": np.ones((3, 2, 2)), "b": np.zeros((3, 5))}
     assert snr.flat(tree).shape == (3, 9)

@@ -3,22 +3,16 @@ and rendered with the statistics."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from experiment_scripts import load_experiment
 
 
 def _load(name: str = "paper_tables"):
-    """The script ``experiments/<name>.py`` as a module (experiments/ is not a package)."""
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """The script ``experiments/<name>.py`` as a module."""
+    return load_experiment(name)
 
 
 @pytest.mark.slow

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from experiment_scripts import load_experiment
 
 from utility_jax.report.stats import (
     bootstrap_ci,
@@ -19,10 +18,7 @@ from utility_jax.report.stats import (
     summarise_cell,
 )
 
-_PN_PATH = Path(__file__).resolve().parents[1] / "experiments" / "paper_numbers.py"
-_spec = importlib.util.spec_from_file_location("paper_numbers", _PN_PATH)
-pn = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(pn)
+pn = load_experiment("paper_numbers")
 
 
 # ---- mean_std / bootstrap_ci -----------------------------------------------------------------------------
