@@ -104,6 +104,16 @@ def run_setting(task, delay, seeds, env_steps, preset, out: Path) -> dict:
     return res
 
 
+def summary(res: dict) -> str:
+    """One line: the final return and, with two chunks or more, the plateau statistics."""
+    line = f"final {res['final_eval_mean']:.1f} ± {res['final_eval_std']:.1f}"
+    if len(res["env_steps"]) < 2:
+        return line
+    t = tail_stats(res["eval_return"], res["env_steps"])
+    return (f"{line}, last {t['tail_chunks']} chunks {t['tail_mean']:.1f} ± {t['tail_std']:.1f}"
+            f" (slope {t['tail_slope_per_1m']:.1f} per 1M steps)")
+
+
 def plot(out: Path, task: str):
     import matplotlib
 
@@ -141,16 +151,10 @@ def main():
     for delay in a.settings:
         name = f"sac_{a.task}_{'dense' if delay == 0 else f'delay{delay}'}.json"
         if (a.out / name).exists():  # done: report its plateau statistics, then re-plot below
-            r = json.loads((a.out / name).read_text())
-            t = tail_stats(r["eval_return"], r["env_steps"])
-            print(f"skip {name} (exists): final {r['final_eval_mean']:.1f} ± "
-                  f"{r['final_eval_std']:.1f}, last {t['tail_chunks']} chunks {t['tail_mean']:.1f}"
-                  f" ± {t['tail_std']:.1f} (slope {t['tail_slope_per_1m']:.1f} per 1M steps)")
+            print(f"skip {name} (exists): {summary(json.loads((a.out / name).read_text()))}")
             continue
         r = run_setting(a.task, delay, a.seeds, a.env_steps, a.preset, a.out)
-        print(f"{name}: final {r['final_eval_mean']:.1f} ± {r['final_eval_std']:.1f}, last "
-              f"{r['tail_chunks']} chunks {r['tail_mean']:.1f} ± {r['tail_std']:.1f} (slope "
-              f"{r['tail_slope_per_1m']:.1f} per 1M steps), best mean "
+        print(f"{name}: {summary(r)}, best mean "
               f"{r['best_eval_mean']:.1f}, compile {r['compile_s']:.0f}s, run {r['wall_s']:.0f}s, "
               f"{r['env_steps_per_s_total']:.0f} env steps/s total", flush=True)
     try:

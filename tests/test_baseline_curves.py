@@ -1,7 +1,11 @@
 """experiments/baseline_curves.py: the plateau statistics recover a known tail mean, spread and
-slope, and refuse a curve too short to have a tail."""
+slope, and refuse a curve too short to have a tail; the script writes a complete curve JSON and
+skips a setting that is done."""
 
 from __future__ import annotations
+
+import json
+import sys
 
 import numpy as np
 import pytest
@@ -27,3 +31,22 @@ def test_tail_stats_need_two_chunks():
     bc = load_experiment("baseline_curves")
     with pytest.raises(ValueError, match="at least 2 chunks"):
         bc.tail_stats(np.zeros((5, 1)), np.array([61440]))
+
+
+def test_script_writes_curves_with_tail_stats_and_skips_when_done(tmp_path, monkeypatch, capsys):
+    """The script the GPU call runs: 2 vmapped seeds x 3 chunks on the point mass (tiny preset)
+    give a complete JSON with per-seed curves and plateau statistics; a second call skips it."""
+    bc = load_experiment("baseline_curves")
+    argv = ["baseline_curves.py", "--task", "point_mass", "--preset", "tiny", "--seeds", "2",
+            "--env-steps", "68", "--settings", "0", "--out", str(tmp_path)]
+    monkeypatch.setattr(sys, "argv", argv)
+    bc.main()
+    r = json.loads((tmp_path / "sac_point_mass_dense.json").read_text())
+    assert r["complete"] and r["chunks_done"] == 3 and r["seeds"] == [0, 1]
+    assert np.asarray(r["eval_return"]).shape == (2, 3) and len(r["env_steps"]) == 3
+    t = bc.tail_stats(r["eval_return"], r["env_steps"])
+    assert {k: r[k] for k in t} == t
+    assert not list(tmp_path.glob("*.partial.json"))
+    capsys.readouterr()
+    bc.main()
+    assert "skip sac_point_mass_dense.json (exists): final" in capsys.readouterr().out
