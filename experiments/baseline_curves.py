@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from utility_jax.report.stats import mean_std
+
 
 def tail_stats(eval_return, env_steps, frac: float = 0.25) -> dict:
     """Plateau statistics of a ``[seed][chunk]`` curve over its last ``frac`` of chunks.
@@ -34,14 +36,10 @@ def tail_stats(eval_return, env_steps, frac: float = 0.25) -> dict:
     if y.shape[1] < 2:
         raise ValueError(f"need at least 2 chunks for tail statistics, got {y.shape[1]}")
     k = min(max(2, int(round(frac * y.shape[1]))), y.shape[1])
-    per_seed = y[:, -k:].mean(axis=1)
+    tail_mean, tail_std = mean_std(y[:, -k:].mean(axis=1))  # over seeds of per-seed tail means
     slope = np.polyfit(x[-k:], y.mean(axis=0)[-k:], 1)[0]
-    return {
-        "tail_chunks": k, "tail_from_env_steps": int(x[-k]),
-        "tail_mean": float(per_seed.mean()),
-        "tail_std": float(per_seed.std(ddof=1)) if len(per_seed) > 1 else 0.0,
-        "tail_slope_per_1m": float(slope * 1e6),
-    }
+    return {"tail_chunks": k, "tail_from_env_steps": int(x[-k]), "tail_mean": tail_mean,
+            "tail_std": tail_std, "tail_slope_per_1m": float(slope * 1e6)}
 
 
 def run_setting(task, delay, seeds, env_steps, preset, out: Path) -> dict:
