@@ -10,14 +10,9 @@ import pytest
 from experiment_scripts import load_experiment
 
 
-def _load(name: str = "paper_tables"):
-    """The script ``experiments/<name>.py`` as a module."""
-    return load_experiment(name)
-
-
 @pytest.mark.slow
 def test_cell_is_recorded_skipped_when_done_and_rendered(tmp_path, capsys):
-    pt = _load()
+    pt = load_experiment("paper_tables")
     out, work = tmp_path / "paper", tmp_path / "work"
     argv = ["--task", "point_mass", "--setting", "delayed", "--methods", "sac", "constraint-only",
             "--seeds", "2", "--preset", "tiny", "--out", str(out), "--work", str(work), "--",
@@ -51,7 +46,7 @@ def test_cell_is_recorded_skipped_when_done_and_rendered(tmp_path, capsys):
 
 
 def test_cell_shows_paired_differences_and_drops_a_percentage_of_an_agent_at_zero():
-    pt = _load()
+    pt = load_experiment("paper_tables")
     from utility_jax.report.stats import summarise_cell
 
     strong = {"final": [60.0, 70.0, 80.0], "agent": [40.0, 50.0, 45.0], "continued": [41., 52., 40.]}
@@ -69,7 +64,7 @@ def test_cell_shows_paired_differences_and_drops_a_percentage_of_an_agent_at_zer
 
 
 def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(tmp_path):
-    f2 = _load("figure2_curves")
+    f2 = load_experiment("figure2_curves")
     curve = lambda rows: {"env_steps": [10.0, 20.0], "eval_per_seed": rows}  # noqa: E731
     runs = [{"agent": [0.0, 2.0], "commit": "a",
              "methods": {"sac": {"label": "SAC continued", "curve": curve([[1, 2], [3, 4]])},
@@ -104,7 +99,7 @@ def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(
 
 
 def test_render_shows_the_zero_action_column_only_where_a_run_recorded_it(tmp_path):
-    pt = _load()
+    pt = load_experiment("paper_tables")
     run = {"agent": [1.0, 3.0], "commit": "a", "device": "cpu", "command": "c",
            "stage_wall_s": {"sac": 2.0},
            "methods": {"sac": {"label": "SAC continued", "final_per_seed": [2.0, 4.0],
