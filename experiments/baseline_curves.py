@@ -112,20 +112,30 @@ def summary(res: dict) -> str:
             f" (slope {t['tail_slope_per_1m']:.1f} per 1M steps)")
 
 
+def curve_files(out: Path, task: str) -> list[Path]:
+    """The curve JSON files to plot: each setting's complete ``.json``, or, where a call was cut
+    short and left only its ``.partial.json`` (written after every chunk), that partial curve."""
+    done = sorted(out.glob(f"sac_{task}_*.json"))
+    complete = {f.name for f in done if not f.name.endswith(".partial.json")}
+    return [f for f in done if not f.name.endswith(".partial.json")
+            or f.name.replace(".partial.json", ".json") not in complete]
+
+
 def plot(out: Path, task: str):
+    """Draw every curve of ``curve_files`` (mean ± sample std over seeds) into one PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for f in sorted(out.glob(f"sac_{task}_*.json")):
-        if f.name.endswith(".partial.json"):
-            continue
+    for f in curve_files(out, task):
         r = json.loads(f.read_text())
         x = np.asarray(r["env_steps"])
         y = np.asarray(r["eval_return"])
         label = "dense" if r["delay"] == 0 else f"delayed ({r['delay']})"
+        if not r.get("complete", True):
+            label += f", cut at {r['chunks_done']} chunks"
         sd = y.std(0, ddof=1) if y.shape[0] > 1 else np.zeros(y.shape[1])  # as in the JSON
         ax.plot(x, y.mean(0), label=f"{label}, {len(r['seeds'])} seeds")
         ax.fill_between(x, y.mean(0) - sd, y.mean(0) + sd, alpha=0.25)

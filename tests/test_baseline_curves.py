@@ -50,3 +50,14 @@ def test_script_writes_curves_with_tail_stats_and_skips_when_done(tmp_path, monk
     capsys.readouterr()
     bc.main()
     assert "skip sac_point_mass_dense.json (exists): final" in capsys.readouterr().out
+
+
+def test_plot_takes_a_partial_curve_only_where_no_complete_one_exists(tmp_path):
+    """A call cut short leaves only ``.partial.json``: it is plotted, unless the same setting also
+    has a complete ``.json`` (then the partial is a stale leftover and is not drawn)."""
+    bc = load_experiment("baseline_curves")
+    for name in ["sac_ant_dense.json", "sac_ant_dense.partial.json",
+                 "sac_ant_delay20.partial.json", "sac_hopper_dense.json"]:
+        (tmp_path / name).write_text("{}")
+    names = [f.name for f in bc.curve_files(tmp_path, "ant")]
+    assert names == ["sac_ant_delay20.partial.json", "sac_ant_dense.json"]
