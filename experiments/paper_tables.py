@@ -2,10 +2,11 @@
 
 One call trains the SAC agent of one (task, setting) for N vmapped seeds, explains it, and runs
 the requested methods one after the other with the same improvement budget (they share the agent).
-The per-seed final ground-truth returns of the agent and of every method, the wall time of every
-stage and the run's config are appended to ``<out>/<setting>_<task>.json``; methods already in
-that file are skipped, so a table is filled over several device calls (each call retrains the
-agent with the same seeds and records that agent's returns next to its methods).
+As each method finishes, its per-seed final ground-truth returns, the agent's, the wall time of
+every stage and the run's config are appended to ``<out>/<setting>_<task>.json``; methods already
+in that file are skipped, so a table is filled over several device calls (each call retrains the
+agent with the same seeds and records that agent's returns next to its methods), and a call cut
+short keeps the methods it finished.
 
     # Table 1 + 2 + 3 cells of delayed ant (T=100), 3 seeds, paper-scale GPU preset:
     python experiments/paper_tables.py --task ant --setting delayed --seeds 3 \\
@@ -67,28 +68,51 @@ def done_methods(path: Path) -> set[str]:
 
 
 def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path, preset: str,
-             work: Path, extra: list[str], name: str | None = None) -> dict | None:
-    """Run the pipeline for the methods of (task, setting) not yet in ``out``; append the result.
+             work: Path, extra: list[str], name: str | None = None) -> list[dict]:
+    """Run the pipeline for the methods of (task, setting) not yet in ``out``; record each one.
+
+    The methods run one at a time in the same run directory (the first call trains the agent,
+    each later one resumes it and reuses the agent), and each method's record is appended to the
+    results file as soon as that method is done: a call cut short (a device call's timeout)
+    keeps every method it finished. Records of one run directory share its ``run`` name, by
+    which `collect` pairs each method with its run's SAC continued; so when ``methods`` holds
+    ``sac`` and a new run starts, SAC continued runs in it first even if recorded before.
 
     ``name``: a fixed run directory name under ``work``; when that directory already holds an
     interrupted run (its ``config.json``), the run is continued with ``--resume`` instead of
     started again, so one cell can span several device calls on the same machine."""
+    from utility_jax.pipeline import check_methods
+
+    path = results_path(out, setting, task)
+    methods = check_methods(methods)
+    todo = [m for m in methods if m not in done_methods(path)]
+    if not todo:
+        print(f"[paper_tables] {path.name}: {', '.join(methods)} already recorded")
+        return []
+    name = name or f"{setting}_{task}_{time.strftime('%Y%m%d-%H%M%S')}"
+    if "sac" in methods and "sac" not in todo and not (work / name / "config.json").exists():
+        # A new run (a new agent): its methods are compared with its own SAC continued, so SAC
+        # continued is run again, first, even though an earlier run recorded one.
+        todo = ["sac", *todo]
+    return [_run_method(task, setting, m, seeds, out, preset, work, extra, name) for m in todo]
+
+
+def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, preset: str,
+                work: Path, extra: list[str], name: str) -> dict:
+    """Run one method in the run directory ``work/name`` (started, or resumed when it exists)
+    and append its record to the results file of (setting, task)."""
     from utility_jax import run
-    from utility_jax.pipeline import METHOD_LABELS, check_methods
+    from utility_jax.pipeline import METHOD_LABELS
     from utility_jax.report.metrics import git_commit
 
     path = results_path(out, setting, task)
-    todo = [m for m in check_methods(methods) if m not in done_methods(path)]
-    if not todo:
-        print(f"[paper_tables] {path.name}: {', '.join(methods)} already recorded")
-        return None
     delay, T = SETTINGS[setting]
-    name = name or f"{setting}_{task}_{time.strftime('%Y%m%d-%H%M%S')}"
     argv = ["--task", task, "--delay", str(delay), "--episode-length", str(T), "--preset", preset,
-            "--seeds", str(seeds), "--out", str(work), "--name", name, "--methods", *todo, *extra]
+            "--seeds", str(seeds), "--out", str(work), "--name", name, "--methods", method,
+            *extra]
     if (work / name / "config.json").exists():
         # Continue the interrupted run: its saved config fixes task, seeds, preset and budgets.
-        argv = ["--resume", str(work / name), "--methods", *todo,
+        argv = ["--resume", str(work / name), "--methods", method,
                 *[a for a in extra if a.startswith("--no-")]]
     print(f"[paper_tables] python -m utility_jax.run {' '.join(argv)}", flush=True)
     t = time.perf_counter()
@@ -100,17 +124,16 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
     ev = json.loads(ev_path.read_text()) if ev_path.exists() else {}
     record = {
         "commit": git_commit(), "command": "python -m utility_jax.run " + " ".join(argv),
-        "device": rep.get("device"), "seeds": seeds, "preset": cfg["preset"],
+        "run": name, "device": rep.get("device"), "seeds": seeds, "preset": cfg["preset"],
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
         "agent": per_seed[rep["agent_label"]],
         # The zero-action policy on the agent's evaluation episodes (a yardstick, not a method).
         "zero_action": ev.get("zero_action", {}).get("per_seed_eval_return"),
         "agent_eval_length": ev.get("per_seed_eval_length"),
-        "methods": {m: {"label": METHOD_LABELS[m],
-                        "final_per_seed": per_seed[rep["method_labels"][m]],
-                        "wall_s": rep["stage_wall_s"].get(m),
-                        "curve": rep.get("curves", {}).get(rep["method_labels"][m])}
-                    for m in todo},
+        "methods": {method: {"label": METHOD_LABELS[method],
+                             "final_per_seed": per_seed[rep["method_labels"][method]],
+                             "wall_s": rep["stage_wall_s"].get(method),
+                             "curve": rep.get("curves", {}).get(rep["method_labels"][method])}},
         "stage_wall_s": rep["stage_wall_s"], "improve_env_steps": rep["improve_env_steps"],
         "baseline_env_steps": rep["baseline_env_steps"], "method_budgets": rep["method_budgets"],
         "explanation": rep.get("explanation", {}), "agent_config": cfg["agent"],
@@ -121,7 +144,7 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
     data["runs"].append(record)
     out.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=1))
-    print(f"[paper_tables] wrote {path}")
+    print(f"[paper_tables] wrote {method} to {path}", flush=True)
     return record
 
 
@@ -129,23 +152,28 @@ def collect(out: Path) -> dict:
     """{setting: {task: {label: {"final": [...], "agent": [...], "wall_s": float,
     "continued": [...] | None}}}} from every results file under ``out``.
 
-    A method is compared with the agent (and SAC continued) of its own run; the "SAC agent"
-    column holds the agent of the last run recorded for that task."""
+    A method is compared with the agent (and SAC continued) of its own run: the records that
+    share a ``run`` name (one per method, see `run_cell`), or, for records from before that
+    field, the record itself. The "SAC agent" column holds the agent of the last run recorded
+    for that task."""
     table: dict = {}
     for f in sorted(out.glob("*_*.json")):
         d = json.loads(f.read_text())
         if "runs" not in d:
             continue
         cells = table.setdefault(d["setting"], {}).setdefault(d["task"], {})
+        run_sac = {r["run"]: r for r in d["runs"] if r.get("run") and "sac" in r["methods"]}
         for r in d["runs"]:
-            cont = r["methods"].get("sac", {}).get("final_per_seed")
+            sac_rec = r if "sac" in r["methods"] else run_sac.get(r.get("run"), {})
+            cont = sac_rec.get("methods", {}).get("sac", {}).get("final_per_seed")
+            sac_wall = sac_rec.get("stage_wall_s", {}).get("sac")
             cells["SAC agent"] = {"final": r["agent"], "agent": r["agent"]}  # the latest run's
             if r.get("zero_action"):  # the yardstick, on the same evaluation episodes
                 cells[ZERO_ACTION] = {"final": r["zero_action"], "agent": r["agent"]}
             for v in r["methods"].values():
                 cells[v["label"]] = {"final": v["final_per_seed"], "agent": r["agent"],
                                      "continued": cont, "wall_s": v["wall_s"],
-                                     "sac_wall_s": r["stage_wall_s"].get("sac"),
+                                     "sac_wall_s": sac_wall,
                                      "commit": r["commit"], "device": r["device"],
                                      "command": r["command"]}
     return table

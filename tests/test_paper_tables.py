@@ -4,6 +4,7 @@ and rendered with the statistics."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -19,30 +20,81 @@ def test_cell_is_recorded_skipped_when_done_and_rendered(tmp_path, capsys):
             "--no-progress", "--episode-length", "10", "--delay", "5"]
     pt.main(argv)
     data = json.loads((out / "delayed_point_mass.json").read_text())
-    (run,) = data["runs"]
-    assert set(run["methods"]) == {"sac", "constraint-only"}
-    assert len(run["agent"]) == 2 and all(len(v["final_per_seed"]) == 2
-                                          for v in run["methods"].values())
-    assert run["commit"] and "--methods sac constraint-only" in run["command"]
-    # The zero-action yardstick and the agent's episode lengths, one per seed, from the run.
-    assert len(run["zero_action"]) == 2 and len(run["agent_eval_length"]) == 2
-    assert all(1 <= n <= 10 for n in run["agent_eval_length"])
-    # Each method's improvement curve: its own env steps from 0 (SAC continued's counter minus the
-    # agent's steps), one evaluation per chunk and seed; the last point is the final return.
-    for m in ("sac", "constraint-only"):
+    first, second = data["runs"]  # one record per method, appended as each one finishes
+    assert set(first["methods"]) == {"sac"} and set(second["methods"]) == {"constraint-only"}
+    assert first["run"] == second["run"] and first["agent"] == second["agent"]  # one shared agent
+    assert "--methods sac" in first["command"] and "--resume" not in first["command"]
+    assert "--resume" in second["command"] and "--methods constraint-only" in second["command"]
+    for run, m in ((first, "sac"), (second, "constraint-only")):
+        assert run["commit"] and len(run["agent"]) == 2
+        assert len(run["methods"][m]["final_per_seed"]) == 2
+        # The zero-action yardstick and the agent's episode lengths, one per seed, from the run.
+        assert len(run["zero_action"]) == 2 and len(run["agent_eval_length"]) == 2
+        assert all(1 <= n <= 10 for n in run["agent_eval_length"])
+        # The method's improvement curve: its own env steps from 0 (SAC continued's counter minus
+        # the agent's steps), one evaluation per chunk and seed; the last point is the final return.
         c = run["methods"][m]["curve"]
         assert len(c["eval_per_seed"]) == 2 and len(c["eval_per_seed"][0]) == len(c["env_steps"])
         assert 0 < c["env_steps"][0] < c["env_steps"][-1] <= run["improve_env_steps"]
         assert [row[-1] for row in c["eval_per_seed"]] == run["methods"][m]["final_per_seed"]
+    # The method of the second record is paired with the first record's SAC continued.
+    cell = pt.collect(out)["delayed"]["point_mass"]["constraint only"]
+    assert cell["continued"] == first["methods"]["sac"]["final_per_seed"]
+    assert cell["sac_wall_s"] == first["stage_wall_s"]["sac"]
     assert not work.exists()  # run directories are removed unless --keep
     pt.main(argv)  # both methods recorded: nothing runs, nothing is appended
-    assert len(json.loads((out / "delayed_point_mass.json").read_text())["runs"]) == 1
+    assert len(json.loads((out / "delayed_point_mass.json").read_text())["runs"]) == 2
     capsys.readouterr()
     pt.main(["--render", "--out", str(out)])
     md = capsys.readouterr().out
     row = next(ln for ln in md.splitlines() if ln.startswith("| point_mass") and "Table 2" not in ln)
     assert "±" in row and "vs agent" in row
     assert "### Table 10" in md and (out / "tables.md").exists()
+
+
+def test_a_cell_cut_short_keeps_the_methods_it_finished(tmp_path, monkeypatch):
+    """A device call's timeout kills the cell during its second method: the first method's
+    record is already written, and the next call (same kept run directory) runs only the second,
+    resuming the run instead of training a new agent."""
+    pt = load_experiment("paper_tables")
+    from utility_jax import run
+
+    calls: list[list[str]] = []
+
+    def fake_main(argv):  # stands in for the pipeline: writes what a finished run leaves behind
+        calls.append(argv)
+        method = argv[argv.index("--methods") + 1]
+        if method == "rice" and len(calls) == 2:
+            raise KeyboardInterrupt  # the timeout, in the middle of the second method
+        d = tmp_path / "work" / "cell"
+        (d / "agent").mkdir(parents=True, exist_ok=True)
+        (d / "config.json").write_text(json.dumps({"preset": "tiny", "agent": {}}))
+        label = {"sac": "SAC continued", "rice": "RICE", "lir": "LIR"}[method]
+        (d / "report.json").write_text(json.dumps({
+            "device": "cpu", "agent_algo": "sac", "agent_label": "SAC agent",
+            "final_returns_per_seed": {"SAC agent": [1.0, 2.0], label: [3.0, 4.0]},
+            "method_labels": {method: label}, "stage_wall_s": {method: 5.0},
+            "improve_env_steps": 10, "baseline_env_steps": 10, "method_budgets": {}}))
+        return d
+
+    monkeypatch.setattr(run, "main", fake_main)
+    args = ["--task", "ant", "--methods", "sac", "rice", "--seeds", "2", "--out",
+            str(tmp_path / "out"), "--work", str(tmp_path / "work"), "--name", "cell", "--keep"]
+    with pytest.raises(KeyboardInterrupt):
+        pt.main(args)
+    runs = json.loads((tmp_path / "out" / "delayed_ant.json").read_text())["runs"]
+    assert [list(r["methods"]) for r in runs] == [["sac"]]
+    pt.main(args)
+    runs = json.loads((tmp_path / "out" / "delayed_ant.json").read_text())["runs"]
+    assert [list(r["methods"]) for r in runs] == [["sac"], ["rice"]]
+    assert calls[2][:2] == ["--resume", str(tmp_path / "work" / "cell")]
+    assert calls[2][2:] == ["--methods", "rice"] and len(calls) == 3
+    # A later call on a fresh machine (no run directory): a new agent, so its own SAC continued
+    # runs first again, then only the method not yet recorded.
+    shutil.rmtree(tmp_path / "work")
+    pt.main(args[:5] + ["lir"] + args[5:])
+    assert [c[c.index("--methods") + 1] for c in calls[3:]] == ["sac", "lir"]
+    assert "--resume" not in calls[3] and calls[4][0] == "--resume"
 
 
 def test_cell_shows_paired_differences_and_drops_a_percentage_of_an_agent_at_zero():
