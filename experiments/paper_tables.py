@@ -143,7 +143,9 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
                                                                "episode_length": T, "runs": []}
     data["runs"].append(record)
     out.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=1))
+    tmp = path.with_suffix(".json.tmp")  # write, then rename: a kill mid-write leaves the old file
+    tmp.write_text(json.dumps(data, indent=1))
+    tmp.replace(path)
     print(f"[paper_tables] wrote {method} to {path}", flush=True)
     return record
 
