@@ -26,6 +26,7 @@ import json
 import shutil
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -74,8 +75,10 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
     The methods run one at a time in the same run directory (the first call trains the agent,
     each later one resumes it and reuses the agent), and each method's record is appended to the
     results file as soon as that method is done: a call cut short (a device call's timeout)
-    keeps every method it finished. Records of one run directory share its ``run`` name, by
-    which `collect` pairs each method with its run's SAC continued; so when ``methods`` holds
+    keeps every method it finished. Records of one run directory share its ``run`` id (the
+    directory name and a random suffix, kept in the directory's ``paper_run_id``, so a later
+    machine's run of the same ``name`` gets another), by which `collect` pairs each method with
+    its run's SAC continued; so when ``methods`` holds
     ``sac`` and a new run starts, SAC continued runs in it first even if recorded before.
 
     ``name``: a fixed run directory name under ``work``; when that directory already holds an
@@ -117,6 +120,9 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
     print(f"[paper_tables] python -m utility_jax.run {' '.join(argv)}", flush=True)
     t = time.perf_counter()
     run_dir = run.main(argv)
+    id_file = run_dir / "paper_run_id"  # one id per run directory, unique across machines
+    if not id_file.exists():
+        id_file.write_text(f"{name}-{uuid.uuid4().hex[:8]}")
     rep = json.loads((run_dir / "report.json").read_text())
     cfg = json.loads((run_dir / "config.json").read_text())
     per_seed = rep["final_returns_per_seed"]
@@ -124,7 +130,7 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
     ev = json.loads(ev_path.read_text()) if ev_path.exists() else {}
     record = {
         "commit": git_commit(), "command": "python -m utility_jax.run " + " ".join(argv),
-        "run": name, "device": rep.get("device"), "seeds": seeds, "preset": cfg["preset"],
+        "run": id_file.read_text(), "device": rep.get("device"), "seeds": seeds, "preset": cfg["preset"],
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
         "agent": per_seed[rep["agent_label"]],
         # The zero-action policy on the agent's evaluation episodes (a yardstick, not a method).
@@ -155,7 +161,7 @@ def collect(out: Path) -> dict:
     "continued": [...] | None}}}} from every results file under ``out``.
 
     A method is compared with the agent (and SAC continued) of its own run: the records that
-    share a ``run`` name (one per method, see `run_cell`), or, for records from before that
+    share a ``run`` id (one per method, see `run_cell`), or, for records from before that
     field, the record itself. The "SAC agent" column holds the agent of the last run recorded
     for that task."""
     table: dict = {}

@@ -95,6 +95,9 @@ def test_a_cell_cut_short_keeps_the_methods_it_finished(tmp_path, monkeypatch):
     pt.main(args[:5] + ["lir"] + args[5:])
     assert [c[c.index("--methods") + 1] for c in calls[3:]] == ["sac", "lir"]
     assert "--resume" not in calls[3] and calls[4][0] == "--resume"
+    runs = json.loads((tmp_path / "out" / "delayed_ant.json").read_text())["runs"]
+    ids = [r["run"] for r in runs]  # the run of the same --name on the new machine is another run
+    assert ids[0] == ids[1] != ids[2] == ids[3] and all(i.startswith("cell-") for i in ids)
 
 
 def test_cell_shows_paired_differences_and_drops_a_percentage_of_an_agent_at_zero():
