@@ -16,7 +16,9 @@ short keeps the methods it finished.
 
 Settings: ``delayed`` (delay 20, T=100; Tables 1-3), ``dense`` (delay 0, T=100; Tables 6, 8, 9),
 ``delayed1000`` / ``dense1000`` (T=1000; Table 7). Table 10 is the wall time of each method's
-stage as a ratio to SAC continued's, from the same runs.
+stage as a ratio to SAC continued's, from the same runs; where the records carry the stages'
+``stage_timing`` (since session 36), also the ratio per env step of the chunks after the first,
+which leaves out the compile that dominates a short budget.
 """
 
 from __future__ import annotations
@@ -143,6 +145,8 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         "stage_wall_s": rep["stage_wall_s"], "improve_env_steps": rep["improve_env_steps"],
         "baseline_env_steps": rep["baseline_env_steps"], "method_budgets": rep["method_budgets"],
         "explanation": rep.get("explanation", {}), "agent_config": cfg["agent"],
+        # Each stage's split of init, first chunk (with its compile) and steady chunks.
+        "stage_timing": rep.get("stage_timing", {}),
     }
     data = json.loads(path.read_text()) if path.exists() else {"task": task, "setting": setting,
                                                                "delay": delay,
@@ -158,7 +162,8 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
 
 def collect(out: Path) -> dict:
     """{setting: {task: {label: {"final": [...], "agent": [...], "wall_s": float,
-    "continued": [...] | None}}}} from every results file under ``out``.
+    "continued": [...] | None, "steady_s": float | None, ...}}}} from every results file under
+    ``out`` (``sac_wall_s`` and ``sac_steady_s``: the same run's SAC continued).
 
     A method is compared with the agent (and SAC continued) of its own run: the records that
     share a ``run`` id (one per method, see `run_cell`), or, for records from before that
@@ -175,16 +180,24 @@ def collect(out: Path) -> dict:
             sac_rec = r if "sac" in r["methods"] else run_sac.get(r.get("run"), {})
             cont = sac_rec.get("methods", {}).get("sac", {}).get("final_per_seed")
             sac_wall = sac_rec.get("stage_wall_s", {}).get("sac")
+            sac_steady = _steady_s(sac_rec, "sac")
             cells["SAC agent"] = {"final": r["agent"], "agent": r["agent"]}  # the latest run's
             if r.get("zero_action"):  # the yardstick, on the same evaluation episodes
                 cells[ZERO_ACTION] = {"final": r["zero_action"], "agent": r["agent"]}
-            for v in r["methods"].values():
+            for m, v in r["methods"].items():
                 cells[v["label"]] = {"final": v["final_per_seed"], "agent": r["agent"],
                                      "continued": cont, "wall_s": v["wall_s"],
-                                     "sac_wall_s": sac_wall,
+                                     "sac_wall_s": sac_wall, "steady_s": _steady_s(r, m),
+                                     "sac_steady_s": sac_steady,
                                      "commit": r["commit"], "device": r["device"],
                                      "command": r["command"]}
     return table
+
+
+def _steady_s(record: dict, method: str) -> float | None:
+    """Seconds per env step of ``method``'s chunks after its first (compile excluded), where the
+    record has it (records from before session 36 do not)."""
+    return (record.get("stage_timing", {}).get(method) or {}).get("steady_s_per_env_step")
 
 
 def cell_text(v: dict, *, is_agent: bool = False) -> str:
@@ -236,21 +249,26 @@ def render(out: Path) -> str:
                 out_cells.append(cell_text(v, is_agent=c in ("SAC agent", ZERO_ACTION)))
             lines.append(f"| {task} | " + " | ".join(out_cells) + " |")
         lines.append("")
-    # Table 10: wall time of each method's stage relative to SAC continued (same runs).
+    # Table 10: wall time of each method's stage relative to SAC continued (same runs), and the
+    # same ratio per env step of the chunks after the first (compile excluded) where recorded.
     rows = []
     for setting, tasks in data.items():
         for task, row in sorted(tasks.items()):
-            ratios = {c: v["wall_s"] / v["sac_wall_s"] for c, v in row.items()
-                      if v.get("wall_s") and v.get("sac_wall_s")}
+            ratios = {}
+            for c, v in row.items():
+                if not (v.get("wall_s") and v.get("sac_wall_s")):
+                    continue
+                ratios[c] = f"{v['wall_s'] / v['sac_wall_s']:.2f}x"
+                if v.get("steady_s") and v.get("sac_steady_s"):
+                    ratios[c] += f" (steady {v['steady_s'] / v['sac_steady_s']:.2f}x)"
             if ratios:
                 rows.append((f"{setting} {task}", ratios))
     if rows:
         cols = sorted({c for _, r in rows for c in r})
         lines += ["### Table 10 (wall time of each method's stage / SAC continued's, same env "
-                  "steps)", "", "| setting, task | " + " | ".join(cols) + " |",
-                  "|---" * (len(cols) + 1) + "|"]
-        lines += [f"| {n} | " + " | ".join(f"{r[c]:.2f}x" if c in r else "—" for c in cols) + " |"
-                  for n, r in rows]
+                  "steps; in brackets, per env step after the first chunk, compile excluded)", "",
+                  "| setting, task | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+        lines += [f"| {n} | " + " | ".join(r.get(c, "—") for c in cols) + " |" for n, r in rows]
         lines.append("")
     return "\n".join(lines)
 

@@ -28,6 +28,7 @@ def test_cell_is_recorded_skipped_when_done_and_rendered(tmp_path, capsys):
     for run, m in ((first, "sac"), (second, "constraint-only")):
         assert run["commit"] and len(run["agent"]) == 2
         assert len(run["methods"][m]["final_per_seed"]) == 2
+        assert m in run["stage_timing"]  # the stage's compile / steady split, for Table 10
         # The zero-action yardstick and the agent's episode lengths, one per seed, from the run.
         assert len(run["zero_action"]) == 2 and len(run["agent_eval_length"]) == 2
         assert all(1 <= n <= 10 for n in run["agent_eval_length"])
@@ -74,6 +75,7 @@ def test_a_cell_cut_short_keeps_the_methods_it_finished(tmp_path, monkeypatch):
             "device": "cpu", "agent_algo": "sac", "agent_label": "SAC agent",
             "final_returns_per_seed": {"SAC agent": [1.0, 2.0], label: [3.0, 4.0]},
             "method_labels": {method: label}, "stage_wall_s": {method: 5.0},
+            "stage_timing": {method: {"steady_s_per_env_step": 0.5}},
             "improve_env_steps": 10, "baseline_env_steps": 10, "method_budgets": {}}))
         return d
 
@@ -84,6 +86,7 @@ def test_a_cell_cut_short_keeps_the_methods_it_finished(tmp_path, monkeypatch):
         pt.main(args)
     runs = json.loads((tmp_path / "out" / "delayed_ant.json").read_text())["runs"]
     assert [list(r["methods"]) for r in runs] == [["sac"]]
+    assert runs[0]["stage_timing"] == {"sac": {"steady_s_per_env_step": 0.5}}  # kept for Table 10
     pt.main(args)
     runs = json.loads((tmp_path / "out" / "delayed_ant.json").read_text())["runs"]
     assert [list(r["methods"]) for r in runs] == [["sac"], ["rice"]]
@@ -171,3 +174,29 @@ def test_render_shows_the_zero_action_column_only_where_a_run_recorded_it(tmp_pa
     row = next(ln for ln in md if ln.startswith("| ant |"))
     zero_cell = row.strip("|").split("|")[2]
     assert zero_cell.strip().startswith("85.0 ± 7.1") and "vs agent" not in zero_cell
+
+
+def test_table10_adds_the_steady_ratio_where_the_runs_recorded_stage_timing(tmp_path):
+    """Table 10 divides each stage's wall time by its run's SAC continued's; where both records
+    carry `stage_timing`, it also gives the ratio per env step of the chunks after the first
+    (compile excluded), which a short budget's compile would otherwise hide."""
+    pt = load_experiment("paper_tables")
+
+    def record(method, label, wall, steady, run="r-1"):
+        timing = {method: {"steady_s_per_env_step": steady}} if steady else {}
+        return {"agent": [1.0, 3.0], "commit": "a", "device": "gpu", "command": "c", "run": run,
+                "stage_wall_s": {method: wall}, "stage_timing": timing,
+                "methods": {method: {"label": label, "final_per_seed": [2.0, 4.0],
+                                     "wall_s": wall}}}
+
+    runs = [record("sac", "SAC continued", 50.0, 2e-5), record("rice", "RICE", 150.0, 5e-5),
+            record("sil", "SIL", 75.0, None)]
+    (tmp_path / "delayed_ant.json").write_text(
+        json.dumps({"task": "ant", "setting": "delayed", "runs": runs}))
+    md = pt.render(tmp_path).splitlines()
+    i = next(k for k, ln in enumerate(md) if ln.startswith("### Table 10"))
+    cols = [c.strip() for c in md[i + 2].strip("|").split("|")]
+    cells = dict(zip(cols, (c.strip() for c in md[i + 4].strip("|").split("|")), strict=True))
+    assert cells["RICE"] == "3.00x (steady 2.50x)"
+    assert cells["SIL"] == "1.50x"  # no stage_timing recorded: the wall ratio alone
+    assert cells["SAC continued"] == "1.00x (steady 1.00x)"
