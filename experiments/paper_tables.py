@@ -80,8 +80,8 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
     keeps every method it finished. Records of one run directory share its ``run`` id (the
     directory name and a random suffix, kept in the directory's ``paper_run_id``, so a later
     machine's run of the same ``name`` gets another), by which `collect` pairs each method with
-    its run's SAC continued; so when ``methods`` holds
-    ``sac`` and a new run starts, SAC continued runs in it first even if recorded before.
+    its run's SAC continued; so when ``methods`` holds ``sac`` and a new run starts, SAC
+    continued runs in it first even if recorded before.
 
     ``name``: a fixed run directory name under ``work``; when that directory already holds an
     interrupted run (its ``config.json``), the run is continued with ``--resume`` instead of
@@ -132,7 +132,8 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
     ev = json.loads(ev_path.read_text()) if ev_path.exists() else {}
     record = {
         "commit": git_commit(), "command": "python -m utility_jax.run " + " ".join(argv),
-        "run": id_file.read_text(), "device": rep.get("device"), "seeds": seeds, "preset": cfg["preset"],
+        "run": id_file.read_text(), "device": rep.get("device"), "seeds": seeds,
+        "preset": cfg["preset"],
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
         "agent": per_seed[rep["agent_label"]],
         # The zero-action policy on the agent's evaluation episodes (a yardstick, not a method).
@@ -266,7 +267,7 @@ def render(out: Path) -> str:
     if rows:
         cols = sorted({c for _, r in rows for c in r})
         lines += ["### Table 10 (wall time of each method's stage / SAC continued's, same env "
-                  "steps; in brackets, per env step after the first chunk, compile excluded)", "",
+                  "steps; steady: per env step after the first chunk, compile excluded)", "",
                   "| setting, task | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
         lines += [f"| {n} | " + " | ".join(r.get(c, "—") for c in cols) + " |" for n, r in rows]
         lines.append("")
