@@ -4,10 +4,14 @@ accumulated under ``results/paper``.
 
     python experiments/figure2_curves.py --setting delayed   # -> results/paper/figure2_delayed.png
     python experiments/figure2_curves.py --setting dense --tasks ant hopper
+    python experiments/figure2_curves.py --setting delayed --tag ablation \
+        --methods sac utility shaping-only constraint-only shaping-no-diff rice-constraint
 
 Each method's curve is taken from the last run of that task that recorded it (the run's ``curve``:
 its deterministic evaluation after every improvement chunk, per seed; x = the method's own env
 steps since it started, so SAC continued and the methods starting from pi_hat share the axis).
+The paper's Figure 2 shows Table 1's methods, so those are the default (``--methods``); the
+ablation and fidelity variants of Tables 2-3 go to their own figure (``--tag`` names its file).
 The SAC agent's final return in that run is drawn as a dashed line, and the zero-action policy
 (a = 0 every step, a yardstick: an agent below it has learned worse than standing still) as a
 dotted one: from the run's own evaluation where it recorded one, else from
@@ -26,23 +30,31 @@ import numpy as np
 PAPER_TASKS = ("halfcheetah", "hopper", "walker2d", "ant")
 """Panel order of the paper's Figure 2: (a) HalfCheetah (b) Hopper (c) Walker (d) Ant."""
 
+TABLE1_METHODS = ("sac", "utility", "rice", "sil", "lir")
+"""The methods of the paper's Figure 2 and Table 1 (``--methods`` names, SAC continued first)."""
 
-def task_curves(data: dict) -> dict:
+
+def task_curves(data: dict, methods: tuple[str, ...] | None = None) -> dict:
     """{label: {"env_steps": [C], "mean": [C], "std": [C], "seeds": S, "agent_mean": float}} from
-    one ``<setting>_<task>.json`` of paper_tables: the last run that recorded each method's curve.
+    one ``<setting>_<task>.json`` of paper_tables: the last run that recorded each method's curve,
+    for the ``--methods`` names in ``methods`` (None: every method), in that order.
     The std is the sample std over seeds (ddof=1; 0 for one seed), as in the tables."""
     out: dict = {}
+    order = {m: i for i, m in enumerate(methods)} if methods is not None else None
     for run in data["runs"]:
         agent = float(np.mean(run["agent"]))
-        for m in run["methods"].values():
+        for key, m in run["methods"].items():
             c = m.get("curve")
-            if not c:
+            if not c or (order is not None and key not in order):
                 continue
             y = np.asarray(c["eval_per_seed"], float)
             out[m["label"]] = {
                 "env_steps": list(map(float, c["env_steps"])), "mean": y.mean(0).tolist(),
                 "std": (y.std(0, ddof=1) if y.shape[0] > 1 else np.zeros(y.shape[1])).tolist(),
-                "seeds": int(y.shape[0]), "agent_mean": agent, "commit": run.get("commit")}
+                "seeds": int(y.shape[0]), "agent_mean": agent, "commit": run.get("commit"),
+                "method": key}
+    if order is not None:
+        out = dict(sorted(out.items(), key=lambda kv: order[kv[1]["method"]]))
     return out
 
 
@@ -59,9 +71,11 @@ def reference_zero_action(path: Path | None, task: str, episode_length: int) -> 
 
 
 def figure2(results: Path, setting: str, tasks: list[str], out: Path,
-            reference: Path | None = None) -> dict:
-    """Collect every task's curves, plot the panels to ``<out>/figure2_<setting>.png`` and write
-    the plotted numbers to ``<out>/figure2_<setting>.json``; returns that JSON's content.
+            reference: Path | None = None, methods: tuple[str, ...] | None = TABLE1_METHODS,
+            tag: str = "") -> dict:
+    """Collect every task's curves of ``methods`` (None: all), plot the panels to
+    ``<out>/figure2_<setting>[_<tag>].png`` and write the plotted numbers to the same name's
+    ``.json``; returns that JSON's content.
     ``reference``: reference_policies.py's JSON, for runs that recorded no zero-action return."""
     import matplotlib
 
@@ -72,7 +86,7 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
     for task in tasks:
         f = results / f"{setting}_{task}.json"
         data = json.loads(f.read_text()) if f.exists() else {}
-        curves = task_curves(data) if data else {}
+        curves = task_curves(data, methods) if data else {}
         if not curves:
             missing.append(task)
             continue
@@ -87,7 +101,8 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
                 zero_lines[task] = {"value": z, "source": str(reference)}
     if not panels:
         raise SystemExit(f"no recorded curves for setting {setting!r} under {results} (tasks "
-                         f"{', '.join(tasks)}): run experiments/paper_tables.py first")
+                         f"{', '.join(tasks)}; methods {', '.join(methods or ['any'])}): run "
+                         "experiments/paper_tables.py first")
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
     for ax, (task, curves) in zip(axes[0], panels.items(), strict=True):
         for label, c in curves.items():
@@ -108,11 +123,12 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
     axes[0][-1].legend(fontsize=7)
     fig.tight_layout()
     out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / f"figure2_{setting}.png", dpi=120)
+    stem = f"figure2_{setting}" + (f"_{tag}" if tag else "")
+    fig.savefig(out / f"{stem}.png", dpi=120)
     plt.close(fig)
-    summary = {"setting": setting, "panels": panels, "zero_action": zero_lines,
-               "missing": missing}
-    (out / f"figure2_{setting}.json").write_text(json.dumps(summary, indent=1))
+    summary = {"setting": setting, "methods": list(methods) if methods is not None else None,
+               "panels": panels, "zero_action": zero_lines, "missing": missing}
+    (out / f"{stem}.json").write_text(json.dumps(summary, indent=1))
     return summary
 
 
@@ -127,8 +143,15 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--reference", type=Path,
                    default=Path("results/reference_policies/reference_policies.json"),
                    help="reference_policies.py's JSON: the zero-action line for runs without one")
+    p.add_argument("--methods", nargs="+", default=list(TABLE1_METHODS),
+                   help="the --methods names to plot, in legend order (default: Table 1's)")
+    p.add_argument("--tag", default="",
+                   help="suffix of the figure's file names (figure2_<setting>_<tag>.png)")
     a = p.parse_args(argv)
-    s = figure2(a.results, a.setting, a.tasks, a.out or a.results, a.reference)
+    from utility_jax.pipeline import check_methods
+
+    s = figure2(a.results, a.setting, a.tasks, a.out or a.results, a.reference,
+                tuple(check_methods(a.methods)), a.tag)
     print(f"[figure2] {a.setting}: panels {', '.join(s['panels'])}"
           + (f"; no curves for {', '.join(s['missing'])}" if s["missing"] else ""))
     return s

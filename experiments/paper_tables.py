@@ -11,7 +11,8 @@ short keeps the methods it finished.
     # Table 1 + 2 + 3 cells of delayed ant (T=100), 3 seeds, paper-scale GPU preset:
     python experiments/paper_tables.py --task ant --setting delayed --seeds 3 \\
         --methods sac utility rice sil lir shaping-only constraint-only shaping-no-diff rice-constraint
-    # Render every table found under results/paper as markdown (with the paper's numbers):
+    # Render every table found under results/paper as markdown (with the paper's numbers where
+    # its text has them, from experiments/paper_numbers.py):
     python experiments/paper_tables.py --render
 
 Settings: ``delayed`` (delay 20, T=100; Tables 1-3), ``dense`` (delay 0, T=100; Tables 6, 8, 9),
@@ -46,11 +47,16 @@ TABLES = {
     "Table 6 (dense reward, T=100)": ("dense", ["SAC continued", "UTILITY", "RICE", "SIL", "LIR"]),
     "Table 7 (delayed reward, T=1000)": ("delayed1000", ["SAC continued", "UTILITY", "RICE", "SIL",
                                                          "LIR"]),
+    "Table 7 (dense reward, T=1000)": ("dense1000", ["SAC continued", "UTILITY", "RICE", "SIL",
+                                                     "LIR"]),
     "Table 8 (ablation, dense)": ("dense", ["UTILITY", "shaping only", "constraint only"]),
     "Table 9 (fidelity, dense)": ("dense", ["shaping only", "shaping without r - r_hat",
                                             "constraint only", "RICE+constraint"]),
 }
 """Rendered tables: setting and method columns (the SAC agent column is always first)."""
+
+PAPER_ROW_PREFIX = {"delayed1000": "delayed_", "dense1000": "dense_"}
+"""Prefix of a task's row in the paper's Table 7, which holds two settings."""
 
 
 ZERO_ACTION = "zero action (a = 0)"
@@ -132,7 +138,9 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
     ev = json.loads(ev_path.read_text()) if ev_path.exists() else {}
     record = {
         "commit": git_commit(), "command": "python -m utility_jax.run " + " ".join(argv),
-        "run": id_file.read_text(), "device": rep.get("device"), "seeds": seeds,
+        # The run's own seed count: a resumed run keeps its config's, whatever --seeds says.
+        "run": id_file.read_text(), "device": rep.get("device"),
+        "seeds": len(per_seed[rep["agent_label"]]),
         "preset": cfg["preset"],
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
         "agent": per_seed[rep["agent_label"]],
@@ -227,9 +235,47 @@ def cell_text(v: dict, *, is_agent: bool = False) -> str:
     return txt
 
 
+def _paper_numbers():
+    """``experiments/paper_numbers.py`` (the paper's transcribed cells) as a module."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "paper_numbers", Path(__file__).resolve().parent / "paper_numbers.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def paper_row(title: str, setting: str, task: str, cols: list[str]) -> list[str] | None:
+    """The paper's cells of ``task`` in the table ``title`` for our columns ``cols`` ("mean ± std"
+    and, for a method, its change over the paper's SAC agent in percent; "—" where the paper has no
+    such column, e.g. SAC continued), or None when the paper's text has no numbers for that row."""
+    pn = _paper_numbers()
+    t = pn.paper_table(title.split(" (")[0])
+    row = PAPER_ROW_PREFIX.get(setting, "") + task
+    if t["values"] is None or row not in t["values"]:
+        return None
+    cells, ref = t["values"][row], t["reference_column"]
+    rel = pn.relative_improvement_over_sac(title.split(" (")[0])[row]
+    out = []
+    for c in cols:
+        key = ref if c == "SAC agent" else c
+        if key not in cells:
+            out.append("—")
+            continue
+        m, sd = cells[key]
+        txt = f"{m:.2f} ± {sd:.2f}"
+        if key != ref and rel.get(key) is not None:
+            txt += f"<br>{rel[key]:+.0f}% vs its agent"
+        out.append(txt)
+    return out
+
+
 def render(out: Path) -> str:
     """Markdown of every table with data under ``out`` (each cell: see `cell_text`; every method
-    is compared with the agent and SAC continued of its own run, paired by seed)."""
+    is compared with the agent and SAC continued of its own run, paired by seed). Under each of
+    our rows, the paper's row of the same task where its text has one (`paper_row`; it used gym
+    MuJoCo, so compare its changes over its agent, not absolute returns)."""
     data = collect(out)
     lines: list[str] = []
     for title, (setting, cols) in TABLES.items():
@@ -249,6 +295,12 @@ def render(out: Path) -> str:
                     continue
                 out_cells.append(cell_text(v, is_agent=c in ("SAC agent", ZERO_ACTION)))
             lines.append(f"| {task} | " + " | ".join(out_cells) + " |")
+            paper = paper_row(title, setting, task, cols)
+            if paper is not None:
+                lines.append(f"| *paper*, {task} | " + " | ".join(paper) + " |")
+        if not any(paper_row(title, setting, t, cols) for t in cells):
+            lines += ["", "The paper's text has no numbers for these rows "
+                      "(`experiments/paper_numbers.py`)."]
         lines.append("")
     # Table 10: wall time of each method's stage relative to SAC continued (same runs), and the
     # same ratio per env step of the chunks after the first (compile excluded) where recorded.

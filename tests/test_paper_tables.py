@@ -87,9 +87,11 @@ def test_a_cell_cut_short_keeps_the_methods_it_finished(tmp_path, monkeypatch):
     runs = json.loads((tmp_path / "out" / "delayed_ant.json").read_text())["runs"]
     assert [list(r["methods"]) for r in runs] == [["sac"]]
     assert runs[0]["stage_timing"] == {"sac": {"steady_s_per_env_step": 0.5}}  # kept for Table 10
-    pt.main(args)
+    # The next call asks for 5 seeds, but the resumed run keeps its own 2, and its record says so.
+    pt.main([("5" if a == "2" else a) for a in args])
     runs = json.loads((tmp_path / "out" / "delayed_ant.json").read_text())["runs"]
     assert [list(r["methods"]) for r in runs] == [["sac"], ["rice"]]
+    assert [r["seeds"] for r in runs] == [2, 2]
     assert calls[2][:2] == ["--resume", str(tmp_path / "work" / "cell")]
     assert calls[2][2:] == ["--methods", "rice"] and len(calls) == 3
     # A later call on a fresh machine (no run directory): a new agent, so its own SAC continued
@@ -128,7 +130,8 @@ def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(
              "methods": {"sac": {"label": "SAC continued", "curve": curve([[1, 2], [3, 4]])},
                          "rice": {"label": "RICE", "curve": None}}},  # a run from before curves
             {"agent": [4.0, 6.0], "commit": "b",
-             "methods": {"utility": {"label": "UTILITY", "curve": curve([[5, 7], [9, 13]])}}},
+             "methods": {"utility": {"label": "UTILITY", "curve": curve([[5, 7], [9, 13]])},
+                         "shaping-only": {"label": "shaping only", "curve": curve([[0, 1]] * 2)}}},
             {"agent": [1.0, 1.0], "commit": "c", "zero_action": [3.0, 5.0],
              "methods": {"sac": {"label": "SAC continued", "curve": curve([[0, 0], [2, 2]])}}}]
     (tmp_path / "delayed_ant.json").write_text(json.dumps({"runs": runs}))
@@ -139,13 +142,24 @@ def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(
     assert s["zero_action"] == {"ant": {"value": 4.0, "source": "this run's evaluation episodes"}}
     assert s["missing"] == ["hopper"] and list(s["panels"]) == ["ant"]
     ant = s["panels"]["ant"]
-    assert set(ant) == {"SAC continued", "UTILITY"}  # RICE recorded no curve
+    # RICE recorded no curve; shaping only is not one of Figure 2's (Table 1's) methods.
+    assert list(ant) == ["SAC continued", "UTILITY"]
     assert ant["SAC continued"]["commit"] == "c" and ant["SAC continued"]["mean"] == [1.0, 1.0]
     assert ant["UTILITY"]["mean"] == [7.0, 10.0]
     assert np.allclose(ant["UTILITY"]["std"], [np.std([5, 9], ddof=1), np.std([7, 13], ddof=1)])
     assert ant["UTILITY"]["agent_mean"] == 5.0
     assert (tmp_path / "figure2_delayed.png").stat().st_size > 0
     assert json.loads((tmp_path / "figure2_delayed.json").read_text())["missing"] == ["hopper"]
+    # Tables 2-3's variants get their own figure, in the order asked for, under their own name.
+    s = f2.main(["--results", str(tmp_path), "--tasks", "ant", "--reference", str(ref),
+                 "--methods", "shaping-only", "sac", "--tag", "ablation"])
+    assert list(s["panels"]["ant"]) == ["shaping only", "SAC continued"]
+    assert s["panels"]["ant"]["shaping only"]["mean"] == [0.0, 1.0]
+    assert (tmp_path / "figure2_delayed_ablation.png").stat().st_size > 0
+    assert json.loads((tmp_path / "figure2_delayed.json").read_text())["panels"]["ant"].keys() \
+        == {"SAC continued", "UTILITY"}  # the Table 1 figure is left as it was
+    with pytest.raises(ValueError, match="unknown method"):
+        f2.main(["--results", str(tmp_path), "--methods", "utilty"])
     runs[2].pop("zero_action")  # an old run: the line comes from the reference file instead
     (tmp_path / "delayed_ant.json").write_text(json.dumps({"runs": runs}))
     s = f2.main(["--results", str(tmp_path), "--tasks", "ant", "--reference", str(ref)])
@@ -200,3 +214,44 @@ def test_table10_adds_the_steady_ratio_where_the_runs_recorded_stage_timing(tmp_
     assert cells["RICE"] == "3.00x (steady 2.50x)"
     assert cells["SIL"] == "1.50x"  # no stage_timing recorded: the wall ratio alone
     assert cells["SAC continued"] == "1.00x (steady 1.00x)"
+
+
+def test_render_puts_the_papers_row_under_ours_where_its_text_has_one(tmp_path):
+    """Under each of our task rows, the paper's row of the same table and task (its Table 7
+    holds two settings, so a T=1000 row is looked up by setting), with its change over its own
+    agent; a table whose numbers the paper's text lacks says so instead."""
+    pt = load_experiment("paper_tables")
+
+    def results(setting, task, methods):
+        rec = {"agent": [1.0, 3.0], "commit": "a", "device": "cpu", "command": "c", "run": "r",
+               "stage_wall_s": {}, "methods": {
+                   m: {"label": label, "final_per_seed": [2.0, 4.0], "wall_s": None}
+                   for m, label in methods.items()}}
+        (tmp_path / f"{setting}_{task}.json").write_text(
+            json.dumps({"task": task, "setting": setting, "runs": [rec]}))
+
+    results("delayed", "hopper", {"sac": "SAC continued", "shaping-only": "shaping only"})
+    results("delayed1000", "ant", {"utility": "UTILITY"})
+    md = pt.render(tmp_path).splitlines()
+
+    def table(title):
+        i = md.index(f"### {title}")
+        j = next((k for k in range(i + 1, len(md)) if md[k].startswith("### ")), len(md))
+        return md[i:j]
+
+    def cells(rows, first):
+        row = next(ln for ln in rows if ln.startswith(f"| {first} |"))
+        return [c.strip() for c in row.strip("|").split("|")][1:]
+
+    t3 = table("Table 3 (fidelity, delayed)")  # SAC agent, shaping only, ... RICE+constraint
+    ours, paper = cells(t3, "hopper"), cells(t3, "*paper*, hopper")
+    assert len(ours) == len(paper) == 5 and ours[1].startswith("3.0 ± 1.4")
+    assert paper[0] == "192.90 ± 27.18"  # the paper's SAC agent, no change over itself
+    assert paper[1] == "289.10 ± 18.41<br>+50% vs its agent"  # (289.10 - 192.90) / 192.90
+    assert paper[4] == "181.45 ± 12.11<br>-6% vs its agent"
+    t1 = table("Table 1 (delayed reward, T=100)")
+    assert not any(ln.startswith("| *paper*") for ln in t1)
+    assert any("has no numbers for these rows" in ln for ln in t1)
+    t7 = table("Table 7 (delayed reward, T=1000)")  # SAC agent, SAC continued, UTILITY, RICE, ...
+    paper = cells(t7, "*paper*, ant")
+    assert paper[:3] == ["3652.85 ± 59.70", "—", "4929.14 ± 74.26<br>+35% vs its agent"]

@@ -24,7 +24,7 @@ def _final_state(run_dir, stage="agent"):
     return ckpt.name, {k: np.asarray(v) for k, v in raw.items()}
 
 
-def test_run_writes_run_directory_and_kill_and_resume_equals_uninterrupted(tmp_path):
+def test_run_writes_run_directory_and_kill_and_resume_equals_uninterrupted(tmp_path, capsys):
     # One configuration for both halves, so that the cut and resumed runs reuse the compiled
     # programs of the full one.
     args = TINY + ["--out", str(tmp_path), "--seeds", "2"]
@@ -36,6 +36,7 @@ def test_run_writes_run_directory_and_kill_and_resume_equals_uninterrupted(tmp_p
     assert len(lines) == 2 * 2  # 2 chunks x 2 seeds
     ev = json.loads((d / "agent" / "evaluation.json").read_text())
     assert len(ev["per_seed_eval_return"]) == 2
+    assert ev["std"] == pytest.approx(np.std(ev["per_seed_eval_return"], ddof=1))  # sample std
     assert "agent (SAC) ground-truth return" in (d / "report.md").read_text()
 
     cut = run.main(args + ["--name", "cut", "--stop-after-chunks", "1"])
@@ -48,6 +49,21 @@ def test_run_writes_run_directory_and_kill_and_resume_equals_uninterrupted(tmp_p
     assert name_a == name_b
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
     assert (cut / "agent" / "metrics.jsonl").read_text() == (d / "agent" / "metrics.jsonl").read_text()
+
+    # Resuming a finished agent reuses its evaluation (and keeps its training timing) ...
+    ev_path = d / "agent" / "evaluation.json"
+    before = ev_path.read_text()
+    capsys.readouterr()
+    run.main(["--resume", str(d), "--no-progress"])
+    assert ev_path.read_text() == before and f"loaded from {ev_path}" in capsys.readouterr().out
+    # ... unless the file is unreadable (cut mid-write): then the agent is evaluated again, to the
+    # same returns (CPU), and the file is written whole.
+    ev_path.write_text(before[: len(before) // 2])
+    run.main(["--resume", str(d), "--no-progress"])
+    again = json.loads(ev_path.read_text())
+    assert "loaded from" not in capsys.readouterr().out
+    assert again["per_seed_eval_return"] == ev["per_seed_eval_return"]
+    assert again["zero_action"] == ev["zero_action"]
 
 
 def test_unknown_task_lists_known_tasks(tmp_path):
@@ -97,6 +113,7 @@ def test_full_pipeline_end_to_end_and_kill_resume_equals_uninterrupted(tmp_path)
     for m in ("utility", "sac"):
         t = rep["stage_timing"][m]
         assert t["chunks_run"] == 2 and 0 < t["steady_chunk_s"] <= t["loop_s"]
+        assert 0 < t["save_s"] < t["loop_s"] and 0 < t["steady_compute_s"] < t["steady_chunk_s"]
         assert t["env_steps_per_chunk"] > 0
     assert rep["steady_wall_ratio_vs_sac_continued"]["UTILITY"] > 0
     # Killed during the agent stage, then resumed: every later stage runs and ends identically.
@@ -118,3 +135,9 @@ def test_steady_chunk_timing_leaves_out_the_first_chunk():
     # Chunks 1-3 ran here (chunk 0 before a resume): (14 - 10) s over the 2 chunks after the first.
     assert t == {"steady_chunk_s": 2.0, "env_steps_per_chunk": 100.0, "steady_s_per_env_step": 0.02}
     assert steady_chunk_timing({"chunks_run": 1, "first_chunk_s": 1.0, "loop_s": 1.0}, recs) is None
+    # With the saves timed (1.5 s over the 3 chunks' saves): the 2 later chunks compute in
+    # (14 - 10 - 1.5) / 2 = 1.25 s each, and each chunk's mean save (0.5 s) is added back.
+    t = steady_chunk_timing({"chunks_run": 3, "first_chunk_s": 10.0, "loop_s": 14.0,
+                             "save_s": 1.5}, recs)
+    assert t["steady_compute_s"] == 1.25 and t["save_s_per_chunk"] == 0.5
+    assert t["steady_chunk_s"] == 1.75 and t["steady_s_per_env_step"] == pytest.approx(0.0175)

@@ -480,13 +480,22 @@ def steady_chunk_timing(timing: dict, records: list[dict]) -> dict | None:
     when fewer than two chunks ran in this process (e.g. a resumed stage with one left).
 
     The ratio of two methods' `steady_s_per_env_step` is their cost for the same env steps with
-    compilation taken out; each chunk's checkpoint save is included, as in the stage's wall."""
+    compilation taken out; checkpoint saves are included, as in the stage's wall. Where the timing
+    has `save_s` (the saves' total), the chunks after the first are timed without any save
+    (`steady_compute_s`, per chunk), and the saves are added back as their mean per chunk
+    (`save_s_per_chunk`); older timings (no `save_s`) count every save in the later chunks."""
     n = timing.get("chunks_run", 0)
     if n < 2 or timing.get("first_chunk_s") is None:
         return None
     chunks = sorted({r["chunk"] for r in records})[-n:]
     steps = {r["chunk"]: r["env_steps"] for r in records}
     per_chunk_steps = (steps[chunks[-1]] - steps[chunks[0]]) / (n - 1)
-    s = (timing["loop_s"] - timing["first_chunk_s"]) / (n - 1)
+    out = {}
+    if timing.get("save_s") is not None:
+        compute = (timing["loop_s"] - timing["first_chunk_s"] - timing["save_s"]) / (n - 1)
+        out = {"steady_compute_s": compute, "save_s_per_chunk": timing["save_s"] / n}
+        s = compute + timing["save_s"] / n
+    else:
+        s = (timing["loop_s"] - timing["first_chunk_s"]) / (n - 1)
     return {"steady_chunk_s": s, "env_steps_per_chunk": per_chunk_steps,
-            "steady_s_per_env_step": s / per_chunk_steps if per_chunk_steps > 0 else None}
+            "steady_s_per_env_step": s / per_chunk_steps if per_chunk_steps > 0 else None, **out}

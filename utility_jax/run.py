@@ -128,6 +128,21 @@ def _check_resume(run_dir: Path, args: RunArgs) -> dict:
     return saved
 
 
+def _read_evaluation(path: Path) -> dict | None:
+    """The agent's evaluation.json of a finished agent stage, or None when it is missing or
+    unreadable (e.g. cut mid-write), so that the caller evaluates the agent again."""
+    try:
+        ev = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    fields = ("mean", "std", "per_seed_eval_return", "per_seed_eval_length")
+    if (not isinstance(ev, dict) or not all(k in ev for k in fields)
+            or not isinstance(ev.get("zero_action"), dict)
+            or not all(k in ev["zero_action"] for k in ("mean", *fields[2:]))):
+        return None
+    return ev
+
+
 def main(argv: list[str] | None = None) -> Path:
     """Parse the command line, run the implemented stages, and return the run directory."""
     argv = sys.argv[1:] if argv is None else argv
@@ -146,6 +161,7 @@ def main(argv: list[str] | None = None) -> Path:
     from utility_jax.pipeline import check_methods
     from utility_jax.presets import agent_preset, resolve_preset
     from utility_jax.report.metrics import to_jsonable
+    from utility_jax.report.stats import mean_std
 
     if args.resume is not None:
         saved = _check_resume(Path(args.resume), args)
@@ -230,30 +246,41 @@ def main(argv: list[str] | None = None) -> Path:
         return run_dir
 
     # Stage: evaluate ---------------------------------------------------------------------
-    keys = jax.random.split(jax.random.PRNGKey(10_000 + args.seed), args.seeds)
-    evaluate = jax.jit(jax.vmap(agent.evaluate))
-    actor = actor_params(agent, ts)
-    ev = jax.device_get(evaluate(actor, keys))
-    # The "do nothing" reference (a = 0 every step) on the same episodes, through the same
-    # compiled program: an agent below it has learned something worse than standing still.
-    ev0 = jax.device_get(evaluate(zero_action_actor(agent, actor), keys))
-    evaluation = {"per_seed_eval_return": ev["eval_return"].tolist(),
-                  "mean": float(ev["eval_return"].mean()), "std": float(ev["eval_return"].std()),
-                  "per_seed_eval_length": ev["eval_length"].tolist(),
-                  "zero_action": {"per_seed_eval_return": ev0["eval_return"].tolist(),
-                                  "mean": float(ev0["eval_return"].mean()),
-                                  "per_seed_eval_length": ev0["eval_length"].tolist()},
-                  "episodes_per_seed": cfg.eval_episodes, "agent_wall_s": t_agent,
-                  "timing": timing}
-    (run_dir / "agent" / "evaluation.json").write_text(json.dumps(to_jsonable(evaluation),
-                                                                  indent=1))
+    ev_path = run_dir / "agent" / "evaluation.json"
+    # Written once the agent stage finished: a resumed run reuses it (the same agent), so every
+    # method's record carries the same yardsticks and the agent's own training timing, and the
+    # evaluation (not bit-reproducible on a GPU) is not run again. Unreadable: evaluated again.
+    evaluation = _read_evaluation(ev_path) if args.resume is not None else None
+    if evaluation is not None:
+        how = f"loaded from {ev_path}"
+    else:
+        keys = jax.random.split(jax.random.PRNGKey(10_000 + args.seed), args.seeds)
+        evaluate = jax.jit(jax.vmap(agent.evaluate))
+        actor = actor_params(agent, ts)
+        ev = jax.device_get(evaluate(actor, keys))
+        # The "do nothing" reference (a = 0 every step) on the same episodes, through the same
+        # compiled program: an agent below it has learned something worse than standing still.
+        ev0 = jax.device_get(evaluate(zero_action_actor(agent, actor), keys))
+        # Sample std over seeds (ddof=1), as in the report's and the paper tables' cells.
+        ev_mean, ev_std = mean_std(ev["eval_return"])
+        evaluation = {"per_seed_eval_return": ev["eval_return"].tolist(),
+                      "mean": ev_mean, "std": ev_std,
+                      "per_seed_eval_length": ev["eval_length"].tolist(),
+                      "zero_action": {"per_seed_eval_return": ev0["eval_return"].tolist(),
+                                      "mean": float(ev0["eval_return"].mean()),
+                                      "per_seed_eval_length": ev0["eval_length"].tolist()},
+                      "episodes_per_seed": cfg.eval_episodes, "agent_wall_s": t_agent,
+                      "timing": timing}
+        ev_path.write_text(json.dumps(to_jsonable(evaluation), indent=1))
+        how = f"{t_agent:.0f} s"
     print(f"[utility_jax] agent ground-truth return: {evaluation['mean']:.1f} ± "
-          f"{evaluation['std']:.1f} over {args.seeds} seed(s) ({t_agent:.0f} s; evaluate stage, "
+          f"{evaluation['std']:.1f} over {args.seeds} seed(s) ({how}; evaluate stage, "
           f"{cfg.eval_episodes} fresh episodes per seed; the final table uses the last chunk's "
           "evaluation, as for every method)")
     print(f"[utility_jax] reference: the zero-action policy (a = 0) scores "
           f"{evaluation['zero_action']['mean']:.1f} on the same episodes (episode length "
-          f"{float(ev0['eval_length'].mean()):.0f}; the agent's {float(ev['eval_length'].mean()):.0f})")
+          f"{np.mean(evaluation['zero_action']['per_seed_eval_length']):.0f}; the agent's "
+          f"{np.mean(evaluation['per_seed_eval_length']):.0f})")
 
     if args.agent_only:
         summary = ["# utility_jax run", "", f"- task: {args.task} (delay {args.delay}, "

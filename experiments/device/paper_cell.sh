@@ -1,18 +1,20 @@
-# Shared body of pipeline.sh, baselines.sh, ablation.sh and fidelity.sh: one paper_tables cell
-# (delayed ant T=100 unless TASK / SETTING say otherwise), 3 vmapped seeds, gpu preset, 4
-# improvement chunks, in the kept run directory /tmp/pw/NAME (resumed, and its agent shared, by a
-# later call on the same warm machine).
+# Shared body of pipeline.sh, baselines.sh, ablation.sh, fidelity.sh and tables123.sh: one
+# paper_tables cell (delayed ant T=100 unless TASK / SETTING say otherwise), SEEDS vmapped seeds
+# (3 unless SEEDS says otherwise), gpu preset, 4 improvement chunks, in the kept run directory
+# /tmp/pw/NAME (resumed, and its agent shared, by a later call on the same warm machine).
 # Copies the log, the accumulated tables and the run directories (without checkpoints) to $OUT.
 # Usage: bash experiments/device/paper_cell.sh LABEL SECONDS NAME METHOD [METHOD ...]
 # Another cell: TASK=hopper SETTING=dense bash experiments/device/baselines.sh 560 dense_hopper_s3
-# (TASK: ant by default; SETTING: delayed by default, or another setting of paper_tables.py).
+# (TASK: ant by default; SETTING: delayed by default, or another setting of paper_tables.py;
+# SEEDS: vmapped seeds, 3 by default).
 label=$1 seconds=$2 name=$3
 shift 3
 source experiments/device/setup.sh
 log=/tmp/${label}_log.txt
 timeout "$seconds" python experiments/paper_tables.py --task "${TASK:-ant}" \
-    --setting "${SETTING:-delayed}" --seeds 3 --preset gpu --methods "$@" --out /tmp/paper_out \
-    --work /tmp/pw --name "$name" --keep -- --improve-chunks 4 --no-progress 2>&1 | tee -a "$log"
+    --setting "${SETTING:-delayed}" --seeds "${SEEDS:-3}" --preset gpu --methods "$@" \
+    --out /tmp/paper_out --work /tmp/pw --name "$name" --keep -- --improve-chunks 4 \
+    --no-progress 2>&1 | tee -a "$log"
 echo "$label exit: ${PIPESTATUS[0]}"
 cp "$log" "$OUT/"; cp -r /tmp/paper_out "$OUT/paper"
 (cd /tmp/pw && tar czf "$OUT/runs.tgz" --exclude=checkpoints --exclude=explanation_state \

@@ -155,7 +155,7 @@ def run_chunks(
         t_init = time.perf_counter() - t0
 
         records: list[dict] = []
-        t_first = None
+        t_first, t_save = None, 0.0
         t_loop = time.perf_counter()
         bar = tqdm(range(done, last), total=num_chunks, initial=done, desc=desc, disable=not progress,
                    dynamic_ncols=True)
@@ -173,11 +173,15 @@ def run_chunks(
             bar.set_postfix(env_steps=int(recs[0]["env_steps"]),
                             eval_return=f"{sum(ev) / len(ev):.1f}")
             if (c + 1) % checkpoint_every == 0 or c + 1 == last:
+                ts_save = time.perf_counter()
                 save_checkpoint(ckpt_dir, c + 1, ts, {"chunks_done": c + 1, "seed": seed,
                                                        "seeds": seeds})
+                t_save += time.perf_counter() - ts_save
         bar.close()
+    # loop_s: every chunk of this process with its metrics and checkpoint saves (save_s of it).
     timing = {"init_s": t_init, "first_chunk_s": t_first,
-              "loop_s": time.perf_counter() - t_loop, "chunks_run": last - done}
+              "loop_s": time.perf_counter() - t_loop, "chunks_run": last - done,
+              "save_s": t_save}
     if aot is not None:
         timing["aot_fallbacks"] = aot.fallbacks
     return ts, records, timing
