@@ -1,4 +1,4 @@
-"""Accumulate the paper's comparison tables (1-3, 6-10) from runs of ``python -m utility_jax.run``.
+"""Accumulate the paper's comparison tables (1-10) from runs of ``python -m utility_jax.run``.
 
 One call trains the SAC agent of one (task, setting) for N vmapped seeds, explains it, and runs
 the requested methods one after the other with the same improvement budget (they share the agent).
@@ -16,15 +16,17 @@ short keeps the methods it finished.
     python experiments/paper_tables.py --render
 
 Settings: ``delayed`` (delay 20, T=100; Tables 1-3), ``dense`` (delay 0, T=100; Tables 6, 8, 9),
-``delayed1000`` / ``dense1000`` (T=1000; Table 7). Table 10 is the wall time of each method's
-stage as a ratio to SAC continued's, from the same runs; where the records carry the stages'
-``stage_timing`` (since session 36), also the ratio per env step of the chunks after the first,
-which leaves out the compile that dominates a short budget.
+``delayed1000`` / ``dense1000`` (T=1000; Table 7). ``--agent-algo ppo`` / ``td3`` trains that
+agent instead (Tables 4 and 5, delayed), recorded in ``<setting>_<task>_<algo>.json``. Table 10
+is the wall time of each method's stage as a ratio to SAC continued's, from the same runs; where
+the records carry the stages' ``stage_timing`` (since session 36), also the ratio per env step
+of the chunks after the first, which leaves out the compile that dominates a short budget.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shutil
 import sys
@@ -49,11 +51,16 @@ TABLES = {
                                                          "LIR"]),
     "Table 7 (dense reward, T=1000)": ("dense1000", ["SAC continued", "UTILITY", "RICE", "SIL",
                                                      "LIR"]),
+    "Table 4 (PPO agent, delayed)": ("delayed:ppo", ["PPO continued", "UTILITY", "RICE", "SIL",
+                                                     "LIR"]),
+    "Table 5 (TD3 agent, delayed)": ("delayed:td3", ["TD3 continued", "UTILITY", "RICE", "SIL",
+                                                     "LIR"]),
     "Table 8 (ablation, dense)": ("dense", ["UTILITY", "shaping only", "constraint only"]),
     "Table 9 (fidelity, dense)": ("dense", ["shaping only", "shaping without r - r_hat",
                                             "constraint only", "RICE+constraint"]),
 }
-"""Rendered tables: setting and method columns (the SAC agent column is always first)."""
+"""Rendered tables: setting (``setting:algo`` for a PPO / TD3 agent) and method columns (the
+agent's column is always first)."""
 
 PAPER_ROW_PREFIX = {"delayed1000": "delayed_", "dense1000": "dense_"}
 """Prefix of a task's row in the paper's Table 7, which holds two settings."""
@@ -64,9 +71,20 @@ ZERO_ACTION = "zero action (a = 0)"
 shown where a run recorded it; not a method, so it gets no comparison with the agent."""
 
 
-def results_path(out: Path, setting: str, task: str) -> Path:
-    """The JSON file that accumulates one (setting, task)."""
-    return out / f"{setting}_{task}.json"
+def results_path(out: Path, setting: str, task: str, algo: str = "sac") -> Path:
+    """The JSON file that accumulates one (setting, task) of a SAC agent, or of a PPO / TD3
+    agent (``algo``; Tables 4-5)."""
+    return out / (f"{setting}_{task}.json" if algo == "sac" else f"{setting}_{task}_{algo}.json")
+
+
+def table_key(setting: str, algo: str = "sac") -> str:
+    """The key of ``TABLES`` and `collect` for a setting and agent algorithm."""
+    return setting if algo == "sac" else f"{setting}:{algo}"
+
+
+def agent_column(key: str) -> str:
+    """The agent's column label of a `table_key`, e.g. "SAC agent", "PPO agent"."""
+    return f"{(key.split(':')[1] if ':' in key else 'sac').upper()} agent"
 
 
 def done_methods(path: Path) -> set[str]:
@@ -77,7 +95,8 @@ def done_methods(path: Path) -> set[str]:
 
 
 def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path, preset: str,
-             work: Path, extra: list[str], name: str | None = None) -> list[dict]:
+             work: Path, extra: list[str], name: str | None = None,
+             algo: str = "sac") -> list[dict]:
     """Run the pipeline for the methods of (task, setting) not yet in ``out``; record each one.
 
     The methods run one at a time in the same run directory (the first call trains the agent,
@@ -91,11 +110,13 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
 
     ``name``: a fixed run directory name under ``work``; when that directory already holds an
     interrupted run (its ``config.json``), the run is continued with ``--resume`` instead of
-    started again, so one cell can span several device calls on the same machine."""
+    started again, so one cell can span several device calls on the same machine.
+
+    ``algo``: the agent's algorithm (sac, ppo, td3); ``sac`` is then that algorithm continued."""
     from utility_jax.pipeline import check_methods
 
-    path = results_path(out, setting, task)
-    methods = check_methods(methods)
+    path = results_path(out, setting, task, algo)
+    methods = check_methods(methods, algo)
     todo = [m for m in methods if m not in done_methods(path)]
     if not todo:
         print(f"[paper_tables] {path.name}: {', '.join(methods)} already recorded")
@@ -105,22 +126,23 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
         # A new run (a new agent): its methods are compared with its own SAC continued, so SAC
         # continued is run again, first, even though an earlier run recorded one.
         todo = ["sac", *todo]
-    return [_run_method(task, setting, m, seeds, out, preset, work, extra, name) for m in todo]
+    return [_run_method(task, setting, m, seeds, out, preset, work, extra, name, algo)
+            for m in todo]
 
 
 def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, preset: str,
-                work: Path, extra: list[str], name: str) -> dict:
+                work: Path, extra: list[str], name: str, algo: str = "sac") -> dict:
     """Run one method in the run directory ``work/name`` (started, or resumed when it exists)
-    and append its record to the results file of (setting, task)."""
+    and append its record to the results file of (setting, task, algo)."""
     from utility_jax import run
-    from utility_jax.pipeline import METHOD_LABELS
+    from utility_jax.pipeline import method_label
     from utility_jax.report.metrics import git_commit
 
-    path = results_path(out, setting, task)
+    path = results_path(out, setting, task, algo)
     delay, T = SETTINGS[setting]
     argv = ["--task", task, "--delay", str(delay), "--episode-length", str(T), "--preset", preset,
             "--seeds", str(seeds), "--out", str(work), "--name", name, "--methods", method,
-            *extra]
+            *(["--agent-algo", algo] if algo != "sac" else []), *extra]
     if (work / name / "config.json").exists():
         # Continue the interrupted run: its saved config fixes task, seeds, preset and budgets.
         argv = ["--resume", str(work / name), "--methods", method,
@@ -147,7 +169,7 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         # The zero-action policy on the agent's evaluation episodes (a yardstick, not a method).
         "zero_action": ev.get("zero_action", {}).get("per_seed_eval_return"),
         "agent_eval_length": ev.get("per_seed_eval_length"),
-        "methods": {method: {"label": METHOD_LABELS[method],
+        "methods": {method: {"label": method_label(method, rep["agent_algo"]),
                              "final_per_seed": per_seed[rep["method_labels"][method]],
                              "wall_s": rep["stage_wall_s"].get(method),
                              "curve": rep.get("curves", {}).get(rep["method_labels"][method])}},
@@ -157,9 +179,9 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         # Each stage's split of init, first chunk (with its compile) and steady chunks.
         "stage_timing": rep.get("stage_timing", {}),
     }
-    data = json.loads(path.read_text()) if path.exists() else {"task": task, "setting": setting,
-                                                               "delay": delay,
-                                                               "episode_length": T, "runs": []}
+    data = json.loads(path.read_text()) if path.exists() else {
+        "task": task, "setting": setting, "agent_algo": algo, "delay": delay, "episode_length": T,
+        "runs": []}
     data["runs"].append(record)
     out.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".json.tmp")  # write, then rename: a kill mid-write leaves the old file
@@ -170,27 +192,29 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
 
 
 def collect(out: Path) -> dict:
-    """{setting: {task: {label: {"final": [...], "agent": [...], "wall_s": float,
+    """{table_key: {task: {label: {"final": [...], "agent": [...], "wall_s": float,
     "continued": [...] | None, "steady_s": float | None, ...}}}} from every results file under
-    ``out`` (``sac_wall_s`` and ``sac_steady_s``: the same run's SAC continued).
+    ``out`` (``sac_wall_s`` and ``sac_steady_s``: the same run's SAC continued, or the PPO / TD3
+    agent's algorithm continued; `table_key`: the setting, with ``:ppo`` / ``:td3`` for those).
 
     A method is compared with the agent (and SAC continued) of its own run: the records that
     share a ``run`` id (one per method, see `run_cell`), or, for records from before that
-    field, the record itself. The "SAC agent" column holds the agent of the last run recorded
-    for that task."""
+    field, the record itself. The agent's column ("SAC agent", ...) holds the agent of the last run
+    recorded for that task."""
     table: dict = {}
     for f in sorted(out.glob("*_*.json")):
         d = json.loads(f.read_text())
         if "runs" not in d:
             continue
-        cells = table.setdefault(d["setting"], {}).setdefault(d["task"], {})
+        key = table_key(d["setting"], d.get("agent_algo", "sac"))
+        cells = table.setdefault(key, {}).setdefault(d["task"], {})
         run_sac = {r["run"]: r for r in d["runs"] if r.get("run") and "sac" in r["methods"]}
         for r in d["runs"]:
             sac_rec = r if "sac" in r["methods"] else run_sac.get(r.get("run"), {})
             cont = sac_rec.get("methods", {}).get("sac", {}).get("final_per_seed")
             sac_wall = sac_rec.get("stage_wall_s", {}).get("sac")
             sac_steady = _steady_s(sac_rec, "sac")
-            cells["SAC agent"] = {"final": r["agent"], "agent": r["agent"]}  # the latest run's
+            cells[agent_column(key)] = {"final": r["agent"], "agent": r["agent"]}  # the latest
             if r.get("zero_action"):  # the yardstick, on the same evaluation episodes
                 cells[ZERO_ACTION] = {"final": r["zero_action"], "agent": r["agent"]}
             for m, v in r["methods"].items():
@@ -235,6 +259,7 @@ def cell_text(v: dict, *, is_agent: bool = False) -> str:
     return txt
 
 
+@functools.cache
 def _paper_numbers():
     """``experiments/paper_numbers.py`` (the paper's transcribed cells) as a module."""
     import importlib.util
@@ -259,7 +284,7 @@ def paper_row(title: str, setting: str, task: str, cols: list[str]) -> list[str]
     rel = pn.relative_improvement_over_sac(title.split(" (")[0])[row]
     out = []
     for c in cols:
-        key = ref if c == "SAC agent" else c
+        key = ref if c.endswith(" agent") else c
         if key not in cells:
             out.append("—")
             continue
@@ -283,7 +308,8 @@ def render(out: Path) -> str:
         if not cells:
             continue
         has_zero = any(ZERO_ACTION in row for row in cells.values())
-        cols = ["SAC agent"] + ([ZERO_ACTION] if has_zero else []) + cols
+        agent_col = agent_column(setting)
+        cols = [agent_col] + ([ZERO_ACTION] if has_zero else []) + cols
         lines += [f"### {title}", "", "| task | " + " | ".join(cols) + " |",
                   "|---" * (len(cols) + 1) + "|"]
         for task, row in sorted(cells.items()):
@@ -293,7 +319,7 @@ def render(out: Path) -> str:
                 if v is None:
                     out_cells.append("—")
                     continue
-                out_cells.append(cell_text(v, is_agent=c in ("SAC agent", ZERO_ACTION)))
+                out_cells.append(cell_text(v, is_agent=c in (agent_col, ZERO_ACTION)))
             lines.append(f"| {task} | " + " | ".join(out_cells) + " |")
             paper = paper_row(title, setting, task, cols)
             if paper is not None:
@@ -318,8 +344,9 @@ def render(out: Path) -> str:
                 rows.append((f"{setting} {task}", ratios))
     if rows:
         cols = sorted({c for _, r in rows for c in r})
-        lines += ["### Table 10 (wall time of each method's stage / SAC continued's, same env "
-                  "steps; steady: per env step after the first chunk, compile excluded)", "",
+        lines += ["### Table 10 (wall time of each method's stage / SAC continued's, or PPO / "
+                  "TD3 continued's for those agents, same env steps; steady: per env step after "
+                  "the first chunk, compile excluded)", "",
                   "| setting, task | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
         lines += [f"| {n} | " + " | ".join(r.get(c, "—") for c in cols) + " |" for n, r in rows]
         lines.append("")
@@ -333,6 +360,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--setting", choices=sorted(SETTINGS), default="delayed")
     p.add_argument("--methods", nargs="+", default=["sac", "utility", "rice", "sil", "lir"])
     p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--agent-algo", choices=["sac", "ppo", "td3"], default="sac",
+                   help="the agent's algorithm (ppo / td3: Tables 4-5)")
     p.add_argument("--preset", default="auto")
     p.add_argument("--out", type=Path, default=Path("results/paper"))
     p.add_argument("--work", type=Path, default=Path("runs/paper"),
@@ -351,7 +380,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     for task in a.task:
         run_cell(task, a.setting, a.methods, a.seeds, a.out, a.preset, a.work, a.extra,
-                 name=a.name if len(a.task) == 1 else None)
+                 name=a.name if len(a.task) == 1 else None, algo=a.agent_algo)
         if not a.keep:
             shutil.rmtree(a.work, ignore_errors=True)
 

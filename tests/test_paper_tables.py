@@ -255,3 +255,52 @@ def test_render_puts_the_papers_row_under_ours_where_its_text_has_one(tmp_path):
     t7 = table("Table 7 (delayed reward, T=1000)")  # SAC agent, SAC continued, UTILITY, RICE, ...
     paper = cells(t7, "*paper*, ant")
     assert paper[:3] == ["3652.85 ± 59.70", "—", "4929.14 ± 74.26<br>+35% vs its agent"]
+
+
+def test_a_ppo_agents_cell_goes_to_its_own_file_and_table(tmp_path, monkeypatch):
+    """Tables 4-5: ``--agent-algo ppo`` trains a PPO agent (passed to a new run only), records
+    to ``<setting>_<task>_ppo.json`` with the PPO labels, and renders as Table 4 with a "PPO
+    agent" column, apart from the SAC agents' tables; a SAC-only method is refused."""
+    pt = load_experiment("paper_tables")
+    from utility_jax import run
+
+    calls: list[list[str]] = []
+
+    def fake_main(argv):
+        calls.append(argv)
+        method = argv[argv.index("--methods") + 1]
+        d = tmp_path / "work" / "cell"
+        (d / "agent").mkdir(parents=True, exist_ok=True)
+        (d / "config.json").write_text(json.dumps({"preset": "tiny", "agent": {}}))
+        label = {"sac": "PPO continued", "rice": "RICE"}[method]
+        (d / "report.json").write_text(json.dumps({
+            "device": "cpu", "agent_algo": "ppo", "agent_label": "PPO agent",
+            "final_returns_per_seed": {"PPO agent": [1.0, 3.0],
+                                       label: {"sac": [2.0, 6.0], "rice": [3.0, 9.0]}[method]},
+            "method_labels": {method: label}, "stage_wall_s": {method: 4.0},
+            "improve_env_steps": 10, "baseline_env_steps": 10, "method_budgets": {}}))
+        return d
+
+    monkeypatch.setattr(run, "main", fake_main)
+    out = tmp_path / "out"
+    args = ["--task", "ant", "--agent-algo", "ppo", "--seeds", "2", "--out", str(out), "--work",
+            str(tmp_path / "work"), "--name", "cell", "--keep", "--methods"]
+    pt.main(args + ["sac", "rice"])
+    assert calls[0][calls[0].index("--agent-algo") + 1] == "ppo" and calls[1][0] == "--resume"
+    assert "--agent-algo" not in calls[1]  # the resumed run's config fixes the algorithm
+    assert not (out / "delayed_ant.json").exists()
+    data = json.loads((out / "delayed_ant_ppo.json").read_text())
+    assert data["agent_algo"] == "ppo"
+    assert [r["methods"][m]["label"] for r, m in zip(data["runs"], ("sac", "rice"), strict=True)] \
+        == ["PPO continued", "RICE"]
+    md = pt.render(out).splitlines()
+    assert not any(ln.startswith("### Table 1 ") for ln in md)
+    i = md.index("### Table 4 (PPO agent, delayed)")
+    assert md[i + 2].startswith("| task | PPO agent | PPO continued | UTILITY | RICE |")
+    row = [c.strip() for c in md[i + 4].strip("|").split("|")]
+    assert row[0] == "ant" and row[1].startswith("2.0 ± 1.4") and row[3] == "—"  # no UTILITY
+    assert row[2].startswith("4.0 ± 2.8") and "vs continued" not in row[2]
+    assert row[4].startswith("6.0 ± 4.2") and "+4.0 [+2.0, +6.0] vs agent" in row[4]
+    assert "+2.0 [+1.0, +3.0] vs continued" in row[4]  # paired with its run's PPO continued
+    with pytest.raises(ValueError, match="SAC agents"):
+        pt.main(args + ["rice-constraint"])

@@ -271,7 +271,9 @@ def main(argv: list[str] | None = None) -> Path:
                                       "per_seed_eval_length": ev0["eval_length"].tolist()},
                       "episodes_per_seed": cfg.eval_episodes, "agent_wall_s": t_agent,
                       "timing": timing}
-        ev_path.write_text(json.dumps(to_jsonable(evaluation), indent=1))
+        tmp = ev_path.with_suffix(".json.tmp")  # write, then rename: never half a file
+        tmp.write_text(json.dumps(to_jsonable(evaluation), indent=1))
+        tmp.replace(ev_path)
         how = f"{t_agent:.0f} s"
     print(f"[utility_jax] agent ground-truth return: {evaluation['mean']:.1f} ± "
           f"{evaluation['std']:.1f} over {args.seeds} seed(s) ({how}; evaluate stage, "

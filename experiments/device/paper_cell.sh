@@ -6,15 +6,15 @@
 # Usage: bash experiments/device/paper_cell.sh LABEL SECONDS NAME METHOD [METHOD ...]
 # Another cell: TASK=hopper SETTING=dense bash experiments/device/baselines.sh 560 dense_hopper_s3
 # (TASK: ant by default; SETTING: delayed by default, or another setting of paper_tables.py;
-# SEEDS: vmapped seeds, 3 by default).
+# SEEDS: vmapped seeds, 3 by default; AGENT_ALGO: sac by default, ppo / td3 for Tables 4-5).
 label=$1 seconds=$2 name=$3
 shift 3
 source experiments/device/setup.sh
 log=/tmp/${label}_log.txt
 timeout "$seconds" python experiments/paper_tables.py --task "${TASK:-ant}" \
-    --setting "${SETTING:-delayed}" --seeds "${SEEDS:-3}" --preset gpu --methods "$@" \
-    --out /tmp/paper_out --work /tmp/pw --name "$name" --keep -- --improve-chunks 4 \
-    --no-progress 2>&1 | tee -a "$log"
+    --setting "${SETTING:-delayed}" --seeds "${SEEDS:-3}" --agent-algo "${AGENT_ALGO:-sac}" \
+    --preset gpu --methods "$@" --out /tmp/paper_out --work /tmp/pw --name "$name" --keep \
+    -- --improve-chunks 4 --no-progress 2>&1 | tee -a "$log"
 echo "$label exit: ${PIPESTATUS[0]}"
 cp "$log" "$OUT/"; cp -r /tmp/paper_out "$OUT/paper"
 (cd /tmp/pw && tar czf "$OUT/runs.tgz" --exclude=checkpoints --exclude=explanation_state \
