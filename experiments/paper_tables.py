@@ -136,7 +136,7 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
     and append its record to the results file of (setting, task, algo)."""
     from utility_jax import run
     from utility_jax.pipeline import method_label
-    from utility_jax.report.metrics import git_commit
+    from utility_jax.report.metrics import git_commit, write_json
 
     path = results_path(out, setting, task, algo)
     delay, T = SETTINGS[setting]
@@ -184,9 +184,7 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         "runs": []}
     data["runs"].append(record)
     out.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")  # write, then rename: a kill mid-write leaves the old file
-    tmp.write_text(json.dumps(data, indent=1))
-    tmp.replace(path)
+    write_json(path, data)  # whole: a kill mid-write leaves the old file
     print(f"[paper_tables] wrote {method} to {path}", flush=True)
     return record
 
@@ -276,12 +274,13 @@ def paper_row(title: str, setting: str, task: str, cols: list[str]) -> list[str]
     and, for a method, its change over the paper's SAC agent in percent; "—" where the paper has no
     such column, e.g. SAC continued), or None when the paper's text has no numbers for that row."""
     pn = _paper_numbers()
-    t = pn.paper_table(title.split(" (")[0])
+    name = title.split(" (")[0]  # "Table 3"
+    t = pn.paper_table(name)
     row = PAPER_ROW_PREFIX.get(setting, "") + task
     if t["values"] is None or row not in t["values"]:
         return None
     cells, ref = t["values"][row], t["reference_column"]
-    rel = pn.relative_improvement_over_sac(title.split(" (")[0])[row]
+    rel = pn.relative_improvement_over_sac(name)[row]
     out = []
     for c in cols:
         key = ref if c.endswith(" agent") else c
@@ -312,6 +311,7 @@ def render(out: Path) -> str:
         cols = [agent_col] + ([ZERO_ACTION] if has_zero else []) + cols
         lines += [f"### {title}", "", "| task | " + " | ".join(cols) + " |",
                   "|---" * (len(cols) + 1) + "|"]
+        has_paper = False
         for task, row in sorted(cells.items()):
             out_cells = []
             for c in cols:
@@ -324,7 +324,8 @@ def render(out: Path) -> str:
             paper = paper_row(title, setting, task, cols)
             if paper is not None:
                 lines.append(f"| *paper*, {task} | " + " | ".join(paper) + " |")
-        if not any(paper_row(title, setting, t, cols) for t in cells):
+                has_paper = True
+        if not has_paper:
             lines += ["", "The paper's text has no numbers for these rows "
                       "(`experiments/paper_numbers.py`)."]
         lines.append("")

@@ -135,12 +135,11 @@ def _read_evaluation(path: Path) -> dict | None:
         ev = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    fields = ("mean", "std", "per_seed_eval_return", "per_seed_eval_length")
-    if (not isinstance(ev, dict) or not all(k in ev for k in fields)
-            or not isinstance(ev.get("zero_action"), dict)
-            or not all(k in ev["zero_action"] for k in ("mean", *fields[2:]))):
-        return None
-    return ev
+    need = {"mean", "std", "per_seed_eval_return", "per_seed_eval_length", "zero_action"}
+    need_zero = {"mean", "per_seed_eval_return", "per_seed_eval_length"}
+    ok = (isinstance(ev, dict) and need <= ev.keys() and isinstance(ev["zero_action"], dict)
+          and need_zero <= ev["zero_action"].keys())
+    return ev if ok else None
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -160,7 +159,7 @@ def main(argv: list[str] | None = None) -> Path:
     from utility_jax.envs import make_env
     from utility_jax.pipeline import check_methods
     from utility_jax.presets import agent_preset, resolve_preset
-    from utility_jax.report.metrics import to_jsonable
+    from utility_jax.report.metrics import write_json
     from utility_jax.report.stats import mean_std
 
     if args.resume is not None:
@@ -271,9 +270,7 @@ def main(argv: list[str] | None = None) -> Path:
                                       "per_seed_eval_length": ev0["eval_length"].tolist()},
                       "episodes_per_seed": cfg.eval_episodes, "agent_wall_s": t_agent,
                       "timing": timing}
-        tmp = ev_path.with_suffix(".json.tmp")  # write, then rename: never half a file
-        tmp.write_text(json.dumps(to_jsonable(evaluation), indent=1))
-        tmp.replace(ev_path)
+        write_json(ev_path, evaluation)
         how = f"{t_agent:.0f} s"
     print(f"[utility_jax] agent ground-truth return: {evaluation['mean']:.1f} ± "
           f"{evaluation['std']:.1f} over {args.seeds} seed(s) ({how}; evaluate stage, "

@@ -29,6 +29,15 @@ def append_jsonl(path: Path, records: Iterable[dict]) -> None:
             f.write(json.dumps(to_jsonable(r)) + "\n")
 
 
+def write_json(path: Path, obj: Any) -> None:
+    """Write ``obj`` (made JSON-able) to ``path`` whole: to a temporary file, then renamed, so a
+    kill mid-write leaves the previous file (or none), never half of one."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(to_jsonable(obj), indent=1))
+    tmp.replace(path)
+
+
 def read_jsonl(path: Path) -> list[dict]:
     """All records of a JSON-lines file ([] if it does not exist); a torn last line is dropped."""
     path = Path(path)
