@@ -21,11 +21,16 @@ agent instead (Tables 4 and 5, delayed), recorded in ``<setting>_<task>_<algo>.j
 is the wall time of each method's stage as a ratio to SAC continued's, from the same runs; where
 the records carry the stages' ``stage_timing`` (since session 36), also the ratio per env step
 of the chunks after the first, which leaves out the compile that dominates a short budget.
+
+``--jobs N`` runs up to N methods at once, each in a process of its own, once the agent exists
+(the explanation's methods once it exists too): their compiles, most of a short budget's wall
+time, overlap. Those runs' wall times share the device, so Table 10 leaves them out.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import json
 import shutil
@@ -33,6 +38,7 @@ import sys
 import time
 import uuid
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -96,7 +102,7 @@ def done_methods(path: Path) -> set[str]:
 
 def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path, preset: str,
              work: Path, extra: list[str], name: str | None = None,
-             algo: str = "sac") -> list[dict]:
+             algo: str = "sac", jobs: int = 1, concurrent: int = 1) -> list[dict]:
     """Run the pipeline for the methods of (task, setting) not yet in ``out``; record each one.
 
     The methods run one at a time in the same run directory (the first call trains the agent,
@@ -112,7 +118,11 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
     interrupted run (its ``config.json``), the run is continued with ``--resume`` instead of
     started again, so one cell can span several device calls on the same machine.
 
-    ``algo``: the agent's algorithm (sac, ppo, td3); ``sac`` is then that algorithm continued."""
+    ``algo``: the agent's algorithm (sac, ppo, td3); ``sac`` is then that algorithm continued.
+
+    ``jobs`` > 1: up to that many methods run at once, each in a process of its own (see
+    `_run_concurrently`). ``concurrent``: how many ran at once with this process's methods
+    (recorded; set by `_run_concurrently` for the processes it starts)."""
     from utility_jax.pipeline import check_methods
 
     path = results_path(out, setting, task, algo)
@@ -126,12 +136,16 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
         # A new run (a new agent): its methods are compared with its own SAC continued, so SAC
         # continued is run again, first, even though an earlier run recorded one.
         todo = ["sac", *todo]
-    return [_run_method(task, setting, m, seeds, out, preset, work, extra, name, algo)
-            for m in todo]
+    if jobs > 1:
+        return _run_concurrently(task, setting, todo, seeds, out, preset, work, extra, name, algo,
+                                 jobs)
+    return [_run_method(task, setting, m, seeds, out, preset, work, extra, name, algo,
+                        concurrent) for m in todo]
 
 
 def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, preset: str,
-                work: Path, extra: list[str], name: str, algo: str = "sac") -> dict:
+                work: Path, extra: list[str], name: str, algo: str = "sac",
+                concurrent: int = 1) -> dict:
     """Run one method in the run directory ``work/name`` (started, or resumed when it exists)
     and append its record to the results file of (setting, task, algo)."""
     from utility_jax import run
@@ -150,9 +164,7 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
     print(f"[paper_tables] python -m utility_jax.run {' '.join(argv)}", flush=True)
     t = time.perf_counter()
     run_dir = run.main(argv)
-    id_file = run_dir / "paper_run_id"  # one id per run directory, unique across machines
-    if not id_file.exists():
-        id_file.write_text(f"{name}-{uuid.uuid4().hex[:8]}")
+    run_id = _run_id(run_dir, name)
     rep = json.loads((run_dir / "report.json").read_text())
     cfg = json.loads((run_dir / "config.json").read_text())
     per_seed = rep["final_returns_per_seed"]
@@ -161,7 +173,7 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
     record = {
         "commit": git_commit(), "command": "python -m utility_jax.run " + " ".join(argv),
         # The run's own seed count: a resumed run keeps its config's, whatever --seeds says.
-        "run": id_file.read_text(), "device": rep.get("device"),
+        "run": run_id, "device": rep.get("device"),
         "seeds": len(per_seed[rep["agent_label"]]),
         "preset": cfg["preset"],
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
@@ -178,15 +190,172 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         "explanation": rep.get("explanation", {}), "agent_config": cfg["agent"],
         # Each stage's split of init, first chunk (with its compile) and steady chunks.
         "stage_timing": rep.get("stage_timing", {}),
+        # Methods that ran at once on the device (1: alone); Table 10 compares only lone runs.
+        "concurrent": concurrent,
     }
-    data = json.loads(path.read_text()) if path.exists() else {
-        "task": task, "setting": setting, "agent_algo": algo, "delay": delay, "episode_length": T,
-        "runs": []}
-    data["runs"].append(record)
     out.mkdir(parents=True, exist_ok=True)
-    write_json(path, data)  # whole: a kill mid-write leaves the old file
+    with _locked(out):  # methods running at once append to the same file
+        data = json.loads(path.read_text()) if path.exists() else {
+            "task": task, "setting": setting, "agent_algo": algo, "delay": delay,
+            "episode_length": T, "runs": []}
+        data["runs"].append(record)
+        write_json(path, data)  # whole: a kill mid-write leaves the old file
     print(f"[paper_tables] wrote {method} to {path}", flush=True)
     return record
+
+
+def _run_id(run_dir: Path, name: str) -> str:
+    """The run directory's ``paper_run_id`` (one per run, unique across machines), written on
+    first use."""
+    id_file = run_dir / "paper_run_id"
+    if not id_file.exists():
+        id_file.write_text(f"{name}-{uuid.uuid4().hex[:8]}")
+    return id_file.read_text()
+
+
+@contextlib.contextmanager
+def _locked(directory: Path):
+    """An exclusive lock on ``directory`` (POSIX ``flock``), held for the ``with`` block."""
+    import fcntl
+    import os
+
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def agent_ready(run_dir: Path) -> bool:
+    """Whether the run's agent is trained and evaluated (its ``evaluation.json`` is written
+    after the agent's last chunk)."""
+    return (run_dir / "agent" / "evaluation.json").exists()
+
+
+def explanation_ready(run_dir: Path) -> bool:
+    """Whether every seed's explanation of the run is on disk, complete (its explanation.json
+    and its state checkpoint, which is saved after it)."""
+    from utility_jax.checkpoint import latest_checkpoint
+    from utility_jax.explain.stage import STATE_DIR
+
+    try:
+        cfg = json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    dirs = [run_dir / "explain" / f"seed{cfg.get('seed', 0) + i}" for i in range(cfg["seeds"])]
+    return all((d / "explanation.json").exists() and latest_checkpoint(d / STATE_DIR) is not None
+               for d in dirs)
+
+
+def make_lane(run_dir: Path, lane: Path) -> None:
+    """A run directory ``lane`` for one method of the run ``run_dir``, sharing its agent and its
+    explanation: the agent's small files are copied and its checkpoint directories linked (they
+    are only read), ``explain/`` is linked (written once, by the first UTILITY variant, and only
+    read after), and ``config.json`` and ``paper_run_id`` are copied, so the lane resumes as the
+    same run. ``config.json`` is copied last: a lane without it is made again."""
+    if (lane / "config.json").exists():
+        return
+    shutil.rmtree(lane, ignore_errors=True)
+    (lane / "agent").mkdir(parents=True)
+    for f in (run_dir / "agent").iterdir():
+        if f.is_dir():
+            (lane / "agent" / f.name).symlink_to(f.resolve(), target_is_directory=True)
+        else:
+            shutil.copy2(f, lane / "agent" / f.name)
+    (run_dir / "explain").mkdir(exist_ok=True)
+    (lane / "explain").symlink_to((run_dir / "explain").resolve(), target_is_directory=True)
+    shutil.copy2(run_dir / "paper_run_id", lane / "paper_run_id")
+    shutil.copy2(run_dir / "config.json", lane / "config.json")
+
+
+def _spawn(cmd: list[str], log: Path | None, env: dict):
+    """Start one method's process (``subprocess.Popen``), its output appended to ``log``, or
+    going to this process's own when ``log`` is None."""
+    import subprocess
+
+    if log is None:
+        return subprocess.Popen(cmd, env=env)
+    with open(log, "a") as fh:
+        return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env)
+
+
+def _run_concurrently(task: str, setting: str, todo: list[str], seeds: int, out: Path,
+                      preset: str, work: Path, extra: list[str], name: str, algo: str,
+                      jobs: int) -> list[dict]:
+    """Run ``todo`` with up to ``jobs`` methods at once on the device, each method in a process
+    of its own (``paper_tables.py`` again, for that one method), so that their compiles, which
+    dominate a short budget, overlap.
+
+    Until the run's agent exists, the first method runs alone in ``work/name`` (it trains the
+    agent); after that, each method runs in its own lane ``work/name+<method>`` (`make_lane`),
+    with its output in ``work/name+<method>.log``. A UTILITY variant (or RICE+constraint) waits
+    for the explanation, which the first of them computes while the methods that need none run.
+    The processes allocate device memory as they need it (``XLA_PYTHON_CLIENT_PREALLOCATE=false``
+    unless set). Their records carry ``concurrent``, the number run at once, and Table 10 leaves
+    them out (their wall times share the device). A call cut short keeps each method finished,
+    and the next call resumes the lanes. Raises SystemExit naming the methods that failed."""
+    import os
+
+    from utility_jax.pipeline import UTILITY_VARIANTS
+
+    run_dir = work / name
+    path = results_path(out, setting, task, algo)
+    n = min(jobs, len(todo))
+
+    def command(method: str, run_name: str, concurrent: int) -> list[str]:
+        return [sys.executable, str(Path(__file__).resolve()), "--task", task, "--setting",
+                setting, "--seeds", str(seeds), "--agent-algo", algo, "--preset", preset,
+                "--out", str(out), "--work", str(work), "--keep", "--name", run_name,
+                "--methods", method, "--concurrent", str(concurrent), "--", *extra]
+
+    pending = list(todo)
+    if not agent_ready(run_dir):
+        first = pending.pop(0)
+        print(f"[paper_tables] {first}: alone, until the agent exists", flush=True)
+        if _spawn(command(first, name, 1), None, dict(os.environ)).wait() != 0:
+            raise SystemExit(f"[paper_tables] failed: {first} (its output is above)")
+    _run_id(run_dir, name)
+    env = {**os.environ}
+    env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    running: dict[str, tuple[Any, float, Path]] = {}
+    failed: list[str] = []
+    explainer: str | None = None
+    try:
+        while pending or running:
+            for m in list(pending):
+                if len(running) >= n:
+                    break
+                if m in UTILITY_VARIANTS and not explanation_ready(run_dir):
+                    if explainer in running:
+                        continue  # wait for the explanation the explainer is computing
+                    explainer = m
+                lane = work / f"{name}+{m}"
+                make_lane(run_dir, lane)
+                log = work / f"{lane.name}.log"
+                proc = _spawn(command(m, lane.name, n), log, env)
+                running[m] = (proc, time.perf_counter(), log)
+                pending.remove(m)
+                print(f"[paper_tables] {m}: started in {lane} (log {log})", flush=True)
+            for m, (proc, t0, log) in list(running.items()):
+                if proc.poll() is None:
+                    continue
+                del running[m]
+                tail = log.read_text().splitlines()[-(3 if proc.returncode == 0 else 40):]
+                print(f"[paper_tables] {m}: exit {proc.returncode} after "
+                      f"{time.perf_counter() - t0:.0f} s; its log ends:", flush=True)
+                print("\n".join("    " + ln for ln in tail), flush=True)
+                if proc.returncode != 0:
+                    failed.append(m)
+            time.sleep(1.0)
+    finally:
+        for proc, _, _ in running.values():
+            proc.terminate()
+    if failed:
+        raise SystemExit(f"[paper_tables] failed: {', '.join(failed)} (logs under {work})")
+    run_id = _run_id(run_dir, name)
+    runs = json.loads(path.read_text())["runs"] if path.exists() else []
+    return [r for r in runs if r.get("run") == run_id and set(r["methods"]) & set(todo)]
 
 
 def collect(out: Path) -> dict:
@@ -212,6 +381,7 @@ def collect(out: Path) -> dict:
             cont = sac_rec.get("methods", {}).get("sac", {}).get("final_per_seed")
             sac_wall = sac_rec.get("stage_wall_s", {}).get("sac")
             sac_steady = _steady_s(sac_rec, "sac")
+            sac_alone = sac_rec.get("concurrent", 1) == 1
             cells[agent_column(key)] = {"final": r["agent"], "agent": r["agent"]}  # the latest
             if r.get("zero_action"):  # the yardstick, on the same evaluation episodes
                 cells[ZERO_ACTION] = {"final": r["zero_action"], "agent": r["agent"]}
@@ -220,6 +390,8 @@ def collect(out: Path) -> dict:
                                      "continued": cont, "wall_s": v["wall_s"],
                                      "sac_wall_s": sac_wall, "steady_s": _steady_s(r, m),
                                      "sac_steady_s": sac_steady,
+                                     # Wall times mean something only for lone runs (Table 10).
+                                     "alone": sac_alone and r.get("concurrent", 1) == 1,
                                      "commit": r["commit"], "device": r["device"],
                                      "command": r["command"]}
     return table
@@ -338,6 +510,9 @@ def render(out: Path) -> str:
             for c, v in row.items():
                 if not (v.get("wall_s") and v.get("sac_wall_s")):
                     continue
+                if not v.get("alone", True):
+                    ratios[c] = "— (run with others at once)"
+                    continue
                 ratios[c] = f"{v['wall_s'] / v['sac_wall_s']:.2f}x"
                 if v.get("steady_s") and v.get("sac_steady_s"):
                     ratios[c] += f" (steady {v['steady_s'] / v['sac_steady_s']:.2f}x)"
@@ -371,9 +546,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--name", default=None,
                    help="fixed run directory name under --work (one task): an interrupted run of "
                         "that name is resumed instead of restarted")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="methods run at once, each in a process of its own, once the agent exists "
+                        "(their compiles overlap; Table 10 leaves such runs out)")
+    p.add_argument("--concurrent", type=int, default=1, help=argparse.SUPPRESS)  # set by --jobs
     p.add_argument("--render", action="store_true", help="print the tables found under --out")
     p.add_argument("extra", nargs="*", help="more `utility_jax.run` options, after --")
     a = p.parse_args(argv)
+    if a.jobs < 1:
+        p.error("--jobs must be >= 1")
     if a.render:
         md = render(a.out)
         print(md)
@@ -381,7 +562,8 @@ def main(argv: list[str] | None = None) -> None:
         return
     for task in a.task:
         run_cell(task, a.setting, a.methods, a.seeds, a.out, a.preset, a.work, a.extra,
-                 name=a.name if len(a.task) == 1 else None, algo=a.agent_algo)
+                 name=a.name if len(a.task) == 1 else None, algo=a.agent_algo, jobs=a.jobs,
+                 concurrent=a.concurrent)
         if not a.keep:
             shutil.rmtree(a.work, ignore_errors=True)
 

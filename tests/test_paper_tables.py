@@ -304,3 +304,128 @@ def test_a_ppo_agents_cell_goes_to_its_own_file_and_table(tmp_path, monkeypatch)
     assert "+2.0 [+1.0, +3.0] vs continued" in row[4]  # paired with its run's PPO continued
     with pytest.raises(ValueError, match="SAC agents"):
         pt.main(args + ["rice-constraint"])
+
+
+class _FakeProcess:
+    """Stands in for one method's process in `_run_concurrently`: it finishes at its second
+    poll, having done what the real one leaves behind (the agent, the explanation, a record)."""
+
+    def __init__(self, method, cmd, world):
+        self.method, self.cmd, self.world, self.polls, self.returncode = method, cmd, world, 0, None
+
+    def _finish(self):
+        w, m = self.world, self.method
+        run_dir = w["work"] / "cell"
+        if not (run_dir / "config.json").exists():  # the first method trains the agent
+            (run_dir / "agent" / "checkpoints" / "00000002").mkdir(parents=True)
+            (run_dir / "agent" / "metrics.jsonl").write_text("{}\n")
+            (run_dir / "agent" / "evaluation.json").write_text("{}")
+            (run_dir / "config.json").write_text(json.dumps({"seeds": 2, "seed": 0}))
+            (run_dir / "paper_run_id").write_text("cell-0")
+        if m in ("utility", "constraint-only"):  # a UTILITY variant explains, once
+            dirs = [w["work"] / f"cell+{m}" / "explain" / f"seed{i}" for i in (0, 1)]
+            if not all((d / "explanation.json").exists() for d in dirs):
+                w["explained"].append(m)
+            for d in dirs:
+                if not (d / "explanation.json").exists():
+                    (d / "explanation_state" / "00000000").mkdir(parents=True)
+                    (d / "explanation_state" / "00000000" / "meta.json").write_text("{}")
+                    (d / "explanation.json").write_text("{}")
+        self.returncode = 1 if m == w["fail"] else 0
+
+    def poll(self):
+        self.polls += 1
+        if self.polls >= 2 and self.returncode is None:
+            self.world["running"].discard(self.method)
+            self._finish()
+        return self.returncode
+
+    def wait(self):
+        while self.poll() is None:
+            pass
+        return self.returncode
+
+    def terminate(self):
+        pass
+
+
+def test_jobs_runs_the_first_method_alone_then_the_others_at_once_in_lanes(tmp_path,
+                                                                            monkeypatch):
+    """``--jobs``: the first method trains the agent alone; then up to ``jobs`` methods run at
+    once, each in a lane that links the agent; the UTILITY variants wait for the explanation,
+    which one of them computes; a failed method is named and the others still run."""
+    pt = load_experiment("paper_tables")
+    monkeypatch.setattr(pt.time, "sleep", lambda s: None)
+    work = tmp_path / "work"
+    world = {"work": work, "running": set(), "explained": [], "fail": "sil", "starts": []}
+
+    def fake_spawn(cmd, log, env):
+        m = cmd[cmd.index("--methods") + 1]
+        name = cmd[cmd.index("--name") + 1]
+        world["starts"].append((m, name, int(cmd[cmd.index("--concurrent") + 1]),
+                                sorted(world["running"]), log is None,
+                                env.get("XLA_PYTHON_CLIENT_PREALLOCATE")))
+        if log is not None:
+            log.write_text(f"{m} output\n")
+        world["running"].add(m)
+        return _FakeProcess(m, cmd, world)
+
+    monkeypatch.setattr(pt, "_spawn", fake_spawn)
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
+    args = ["--task", "ant", "--seeds", "2", "--out", str(tmp_path / "out"), "--work", str(work),
+            "--name", "cell", "--keep", "--jobs", "3", "--methods", "sac", "utility",
+            "constraint-only", "rice", "sil"]
+    with pytest.raises(SystemExit, match="failed: sil"):
+        pt.main(args)
+    starts = world["starts"]
+    # constraint-only waits for the explanation; the methods after it, which need none, do not.
+    assert [s[0] for s in starts] == ["sac", "utility", "rice", "sil", "constraint-only"]
+    sac, *lanes = starts
+    assert sac[1:5] == ("cell", 1, [], True)  # alone, in the run itself, its output here
+    assert sac[5] is None  # a lone process preallocates device memory as usual
+    for m, name, concurrent, others, to_this_log, prealloc in lanes:
+        assert name == f"cell+{m}" and concurrent == 3 and len(others) < 3 and not to_this_log
+        assert prealloc == "false"  # several processes share the device's memory
+        assert (work / f"{name}.log").read_text() == f"{m} output\n"
+    # The explanation was computed once, by the first variant, and only then did the second
+    # variant start.
+    assert world["explained"] == ["utility"]
+    assert "utility" not in next(s for s in lanes if s[0] == "constraint-only")[3]
+    lane = work / "cell+rice"
+    assert (lane / "agent" / "checkpoints").resolve() == (work / "cell" / "agent" /
+                                                          "checkpoints").resolve()
+    assert (lane / "agent" / "checkpoints").is_symlink()
+    assert not (lane / "agent" / "metrics.jsonl").is_symlink()  # rewritten on resume: a copy
+    assert (lane / "paper_run_id").read_text() == "cell-0"
+    # A lane left without its config.json (cut while being made) is made again.
+    (lane / "config.json").unlink()
+    (lane / "stray").write_text("x")
+    pt.make_lane(work / "cell", lane)
+    assert (lane / "config.json").exists() and not (lane / "stray").exists()
+
+
+def test_table10_leaves_out_methods_that_ran_at_once(tmp_path):
+    """Wall times of methods that shared the device (``concurrent`` > 1) are not Table 10
+    ratios; a lone run's still are."""
+    pt = load_experiment("paper_tables")
+
+    def rec(run, method, concurrent, wall):
+        return {"run": run, "commit": "x", "device": "gpu", "command": "c", "agent": [0.0, 1.0],
+                "stage_wall_s": {method: wall}, "concurrent": concurrent,
+                "methods": {method: {"label": {"sac": "SAC continued", "rice": "RICE"}[method],
+                                     "final_per_seed": [1.0, 2.0], "wall_s": wall}}}
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "delayed_ant.json").write_text(json.dumps({
+        "task": "ant", "setting": "delayed", "runs": [rec("a", "sac", 1, 10.0),
+                                                      rec("a", "rice", 8, 30.0)]}))
+    (out / "delayed_hopper.json").write_text(json.dumps({
+        "task": "hopper", "setting": "delayed", "runs": [rec("b", "sac", 1, 10.0),
+                                                         rec("b", "rice", 1, 30.0)]}))
+    md = pt.render(out).splitlines()
+    i = next(i for i, ln in enumerate(md) if ln.startswith("### Table 10"))
+    ant = next(ln for ln in md[i:] if ln.startswith("| delayed ant"))
+    hopper = next(ln for ln in md[i:] if ln.startswith("| delayed hopper"))
+    assert "run with others at once" in ant and "3.00x" not in ant
+    assert "3.00x" in hopper and "run with others" not in hopper

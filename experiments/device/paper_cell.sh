@@ -6,16 +6,18 @@
 # Usage: bash experiments/device/paper_cell.sh LABEL SECONDS NAME METHOD [METHOD ...]
 # Another cell: TASK=hopper SETTING=dense bash experiments/device/baselines.sh 560 dense_hopper_s3
 # (TASK: ant by default; SETTING: delayed by default, or another setting of paper_tables.py;
-# SEEDS: vmapped seeds, 3 by default; AGENT_ALGO: sac by default, ppo / td3 for Tables 4-5).
+# SEEDS: vmapped seeds, 3 by default; AGENT_ALGO: sac by default, ppo / td3 for Tables 4-5;
+# JOBS: methods run at once once the agent exists, 1 by default: paper_tables.py --jobs).
 label=$1 seconds=$2 name=$3
 shift 3
 source experiments/device/setup.sh
 log=/tmp/${label}_log.txt
 timeout "$seconds" python experiments/paper_tables.py --task "${TASK:-ant}" \
     --setting "${SETTING:-delayed}" --seeds "${SEEDS:-3}" --agent-algo "${AGENT_ALGO:-sac}" \
-    --preset gpu --methods "$@" --out /tmp/paper_out --work /tmp/pw --name "$name" --keep \
-    -- --improve-chunks 4 --no-progress 2>&1 | tee -a "$log"
+    --jobs "${JOBS:-1}" --preset gpu --methods "$@" --out /tmp/paper_out --work /tmp/pw \
+    --name "$name" --keep -- --improve-chunks 4 --no-progress 2>&1 | tee -a "$log"
 echo "$label exit: ${PIPESTATUS[0]}"
 cp "$log" "$OUT/"; cp -r /tmp/paper_out "$OUT/paper"
+cp /tmp/pw/*.log "$OUT/" 2> /dev/null  # the logs of methods run at once (--jobs)
 (cd /tmp/pw && tar czf "$OUT/runs.tgz" --exclude=checkpoints --exclude=explanation_state \
     --exclude='*.png' --exclude='buffer*' .)
