@@ -2,20 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from experiment_scripts import load_benchmark
 
 
 def _bench():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "checkpoint_save.py"
-    spec = importlib.util.spec_from_file_location("checkpoint_save", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("checkpoint_save")
 
 
 def test_filled_buffer_has_random_rows_then_zeros_and_saves_smaller_when_emptier(tmp_path):

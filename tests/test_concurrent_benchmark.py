@@ -2,19 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
+from experiment_scripts import load_benchmark
 
 
 def _bench():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "concurrent_processes.py"
-    spec = importlib.util.spec_from_file_location("concurrent_processes", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("concurrent_processes")
 
 
 def test_overlap_is_n_times_the_lone_wall_over_the_batch_wall_and_a_late_batch_is_skipped(

@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
+from experiment_scripts import load_benchmark
 
 
 @pytest.mark.slow
 def test_explain_benchmark_tiny_on_point_mass(tmp_path):
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "explain_throughput.py"
-    spec = importlib.util.spec_from_file_location("explain_throughput", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_benchmark("explain_throughput")
     out = tmp_path / "bench.json"
     res = mod.main(["--task", "point_mass", "--tiny", "--episode-length", "20", "--num-demos", "3",
                     "--fidelity-rollouts", "4", "--out", str(out)])
