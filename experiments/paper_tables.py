@@ -315,7 +315,7 @@ def _run_concurrently(task: str, setting: str, todo: list[str], seeds: int, out:
         print(f"[paper_tables] {first}: alone, until the agent exists", flush=True)
         if _spawn(command(first, name, 1), None, dict(os.environ)).wait() != 0:
             raise SystemExit(f"[paper_tables] failed: {first} (its output is above)")
-    _run_id(run_dir, name)
+    run_id = _run_id(run_dir, name)  # written now: every lane copies it
     env = {**os.environ}
     env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     running: dict[str, tuple[Any, float, Path]] = {}
@@ -353,7 +353,6 @@ def _run_concurrently(task: str, setting: str, todo: list[str], seeds: int, out:
             proc.terminate()
     if failed:
         raise SystemExit(f"[paper_tables] failed: {', '.join(failed)} (logs under {work})")
-    run_id = _run_id(run_dir, name)
     runs = json.loads(path.read_text())["runs"] if path.exists() else []
     return [r for r in runs if r.get("run") == run_id and set(r["methods"]) & set(todo)]
 
