@@ -14,6 +14,8 @@ short keeps the methods it finished.
     # Render every table found under results/paper as markdown (with the paper's numbers where
     # its text has them, from experiments/paper_numbers.py):
     python experiments/paper_tables.py --render
+    # Add a device call's records (fetched to DIR/paper) to results/paper, then render:
+    python experiments/paper_tables.py --merge DIR/paper
 
 Settings: ``delayed`` (delay 20, T=100; Tables 1-3), ``dense`` (delay 0, T=100; Tables 6, 8, 9),
 ``delayed1000`` / ``dense1000`` (T=1000; Table 7). ``--agent-algo ppo`` / ``td3`` trains that
@@ -357,6 +359,50 @@ def _run_concurrently(task: str, setting: str, todo: list[str], seeds: int, out:
     return [r for r in runs if r.get("run") == run_id and set(r["methods"]) & set(todo)]
 
 
+HEADER_KEYS = ("task", "setting", "agent_algo", "delay", "episode_length")
+"""The fields of a results file that every record in it shares (checked by `merge`)."""
+
+
+def merge(sources: list[Path], out: Path) -> dict[str, int]:
+    """Append to ``out``'s results files the records of other results files (a device call's
+    ``paper/`` folder, fetched to the dev machine): each source is a results file or a folder of
+    them. A record already in ``out`` (the same ``run`` id and methods) is skipped, so merging
+    the same call twice adds nothing. Returns the number of records added per file name.
+
+    Raises SystemExit, naming both files, when a source's task, setting, agent algorithm, delay
+    or episode length differs from those of the file it would go into."""
+    from utility_jax.report.metrics import write_json
+
+    out.mkdir(parents=True, exist_ok=True)
+    files = [f for s in sources for f in (sorted(s.glob("*.json")) if s.is_dir() else [s])]
+    added: dict[str, int] = {}
+    for f in files:
+        try:
+            src = json.loads(f.read_text())
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"[paper_tables] cannot read {f}: {e}") from e
+        if not isinstance(src, dict) or "runs" not in src or "task" not in src:
+            continue  # not a results file (e.g. a figure's curves)
+        dest = out / f.name
+        with _locked(out):
+            data = json.loads(dest.read_text()) if dest.exists() else {
+                **{k: src.get(k) for k in HEADER_KEYS}, "runs": []}
+            diff = [k for k in HEADER_KEYS if src.get(k) != data.get(k)]
+            if diff:
+                raise SystemExit(f"[paper_tables] {f} and {dest} differ in {', '.join(diff)}: "
+                                 "not merged (results of another cell?)")
+            have = {(r.get("run"), tuple(sorted(r["methods"]))) for r in data["runs"]}
+            new = [r for r in src["runs"]
+                   if (r.get("run"), tuple(sorted(r["methods"]))) not in have]
+            if new:
+                data["runs"] += new
+                write_json(dest, data)
+        added[f.name] = len(new)
+        print(f"[paper_tables] {f} -> {dest}: {len(new)} new of {len(src['runs'])} records",
+              flush=True)
+    return added
+
+
 def collect(out: Path) -> dict:
     """{table_key: {task: {label: {"final": [...], "agent": [...], "wall_s": float,
     "continued": [...] | None, "steady_s": float | None, ...}}}} from every results file under
@@ -550,11 +596,17 @@ def main(argv: list[str] | None = None) -> None:
                         "(their compiles overlap; Table 10 leaves such runs out)")
     p.add_argument("--concurrent", type=int, default=1, help=argparse.SUPPRESS)  # set by --jobs
     p.add_argument("--render", action="store_true", help="print the tables found under --out")
+    p.add_argument("--merge", nargs="+", type=Path, default=None, metavar="SRC",
+                   help="append the records of these results files (or folders of them, e.g. a "
+                        "device call's paper/) to those under --out, skipping ones already there, "
+                        "then render")
     p.add_argument("extra", nargs="*", help="more `utility_jax.run` options, after --")
     a = p.parse_args(argv)
     if a.jobs < 1:
         p.error("--jobs must be >= 1")
-    if a.render:
+    if a.merge:
+        merge(a.merge, a.out)
+    if a.render or a.merge:
         md = render(a.out)
         print(md)
         (a.out / "tables.md").write_text(md)

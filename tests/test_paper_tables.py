@@ -429,3 +429,45 @@ def test_table10_leaves_out_methods_that_ran_at_once(tmp_path):
     hopper = next(ln for ln in md[i:] if ln.startswith("| delayed hopper"))
     assert "run with others at once" in ant and "3.00x" not in ant
     assert "3.00x" in hopper and "run with others" not in hopper
+
+
+def test_merge_appends_a_device_calls_records_once_and_refuses_another_cells(tmp_path):
+    """``--merge`` adds a fetched call's new records to results, skips those already there (a
+    second merge adds nothing), creates a missing file with the source's header, ignores JSON
+    that is not a results file, and refuses a file whose setting differs."""
+    pt = load_experiment("paper_tables")
+
+    def rec(run, method):
+        return {"run": run, "agent": [0.0, 1.0], "methods": {method: {
+            "label": {"sac": "SAC continued", "rice": "RICE"}[method],
+            "final_per_seed": [1.0, 2.0], "wall_s": 1.0}}}
+
+    def results(task, runs, delay=20):
+        return {"task": task, "setting": "delayed", "agent_algo": "sac", "delay": delay,
+                "episode_length": 100, "runs": runs}
+
+    out, call = tmp_path / "results", tmp_path / "call" / "paper"
+    out.mkdir()
+    call.mkdir(parents=True)
+    (out / "delayed_ant.json").write_text(json.dumps(results("ant", [rec("a", "sac")])))
+    (call / "delayed_ant.json").write_text(json.dumps(results(
+        "ant", [rec("a", "sac"), rec("b", "sac"), rec("b", "rice")])))
+    (call / "delayed_hopper.json").write_text(json.dumps(results("hopper", [rec("c", "sac")])))
+    (call / "figure2_delayed.json").write_text(json.dumps({"curves": {}}))
+
+    assert pt.merge([call], out) == {"delayed_ant.json": 2, "delayed_hopper.json": 1}
+    ant = json.loads((out / "delayed_ant.json").read_text())
+    assert [(r["run"], list(r["methods"])) for r in ant["runs"]] == [
+        ("a", ["sac"]), ("b", ["sac"]), ("b", ["rice"])]
+    hopper = json.loads((out / "delayed_hopper.json").read_text())
+    assert {k: hopper[k] for k in pt.HEADER_KEYS} == {k: v for k, v in results(
+        "hopper", []).items() if k != "runs"}
+    assert not (out / "figure2_delayed.json").exists()
+    assert pt.merge([call / "delayed_ant.json"], out) == {"delayed_ant.json": 0}
+    assert len(json.loads((out / "delayed_ant.json").read_text())["runs"]) == 3
+
+    other = tmp_path / "delayed_ant.json"
+    other.write_text(json.dumps(results("ant", [rec("d", "sac")], delay=0)))
+    with pytest.raises(SystemExit, match="differ in delay"):
+        pt.merge([other], out)
+    assert len(json.loads((out / "delayed_ant.json").read_text())["runs"]) == 3
