@@ -18,6 +18,7 @@ timeout "$seconds" python experiments/paper_tables.py --task "${TASK:-ant}" \
     --name "$name" --keep -- --improve-chunks 4 --no-progress 2>&1 | tee -a "$log"
 echo "$label exit: ${PIPESTATUS[0]}"
 cp "$log" "$OUT/"; cp -r /tmp/paper_out "$OUT/paper"
-cp /tmp/pw/*.log "$OUT/" 2> /dev/null  # the logs of methods run at once (--jobs)
+# runs.tgz holds the logs of methods run at once (--jobs; /tmp/pw/*.log) too: at most 8 files
+# come back from a call, so they are not copied one by one.
 (cd /tmp/pw && tar czf "$OUT/runs.tgz" --exclude=checkpoints --exclude=explanation_state \
     --exclude='*.png' --exclude='buffer*' .)
