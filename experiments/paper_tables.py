@@ -290,8 +290,9 @@ def _run_concurrently(task: str, setting: str, todo: list[str], seeds: int, out:
     dominate a short budget, overlap.
 
     Until the run's agent exists, the first method runs alone in ``work/name`` (it trains the
-    agent); after that, each method runs in its own lane ``work/name+<method>`` (`make_lane`),
-    with its output in ``work/name+<method>.log``. A UTILITY variant (or RICE+constraint) waits
+    agent, then goes on with its own method there); once the agent exists, each other method
+    runs in its own lane ``work/name+<method>`` (`make_lane`), with its output in
+    ``work/name+<method>.log``. A UTILITY variant (or RICE+constraint) waits
     for the explanation, which the first of them computes while the methods that need none run.
     The processes allocate device memory as they need it (``XLA_PYTHON_CLIENT_PREALLOCATE=false``
     unless set). Their records carry ``concurrent``, the number run at once, and Table 10 leaves
@@ -311,21 +312,25 @@ def _run_concurrently(task: str, setting: str, todo: list[str], seeds: int, out:
                 "--out", str(out), "--work", str(work), "--keep", "--name", run_name,
                 "--methods", method, "--concurrent", str(concurrent), "--", *extra]
 
-    pending = list(todo)
-    if not agent_ready(run_dir):
-        first = pending.pop(0)
-        print(f"[paper_tables] {first}: alone, until the agent exists", flush=True)
-        if _spawn(command(first, name, 1), None, dict(os.environ)).wait() != 0:
-            raise SystemExit(f"[paper_tables] failed: {first} (its output is above)")
-    run_id = _run_id(run_dir, name)  # written now: every lane copies it
     env = {**os.environ}
     env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-    running: dict[str, tuple[Any, float, Path]] = {}
+    pending = list(todo)
+    running: dict[str, tuple[Any, float, Path | None]] = {}
     failed: list[str] = []
     explainer: str | None = None
+    if not agent_ready(run_dir):
+        # The first method trains the agent in the run directory itself, its output this
+        # process's; the others start once the agent exists, while it goes on with its method.
+        first = pending.pop(0)
+        print(f"[paper_tables] {first}: alone, until the agent exists", flush=True)
+        running[first] = (_spawn(command(first, name, n), None, env), time.perf_counter(), None)
+        explainer = first if first in UTILITY_VARIANTS else None
+    run_id: str | None = None
     try:
         while pending or running:
-            for m in list(pending):
+            if run_id is None and agent_ready(run_dir):
+                run_id = _run_id(run_dir, name)  # written before any lane copies it
+            for m in list(pending) if run_id is not None else []:
                 if len(running) >= n:
                     break
                 if m in UTILITY_VARIANTS and not explanation_ready(run_dir):
@@ -343,12 +348,20 @@ def _run_concurrently(task: str, setting: str, todo: list[str], seeds: int, out:
                 if proc.poll() is None:
                     continue
                 del running[m]
-                tail = log.read_text().splitlines()[-(3 if proc.returncode == 0 else 40):]
                 print(f"[paper_tables] {m}: exit {proc.returncode} after "
-                      f"{time.perf_counter() - t0:.0f} s; its log ends:", flush=True)
-                print("\n".join("    " + ln for ln in tail), flush=True)
+                      f"{time.perf_counter() - t0:.0f} s" + ("; its log ends:" if log else ""),
+                      flush=True)
+                if log is not None:
+                    tail = log.read_text().splitlines()[-(3 if proc.returncode == 0 else 40):]
+                    print("\n".join("    " + ln for ln in tail), flush=True)
                 if proc.returncode != 0:
                     failed.append(m)
+                    if run_id is None:  # no agent: no other method can run
+                        raise SystemExit(f"[paper_tables] failed: {m} (its output is above), "
+                                         "before the agent was trained")
+            if run_id is None and not running:
+                raise SystemExit(f"[paper_tables] the agent of {run_dir} was not trained "
+                                 f"(no agent/evaluation.json); {', '.join(pending)} not run")
             time.sleep(1.0)
     finally:
         for proc, _, _ in running.values():

@@ -308,20 +308,25 @@ def test_a_ppo_agents_cell_goes_to_its_own_file_and_table(tmp_path, monkeypatch)
 
 class _FakeProcess:
     """Stands in for one method's process in `_run_concurrently`: it finishes at its second
-    poll, having done what the real one leaves behind (the agent, the explanation, a record)."""
+    poll, having done what the real one leaves behind (the agent, the explanation, a record).
+    The process that trains the agent (the first, in the run directory itself) writes it at its
+    first poll and finishes at its fourth, as the real one goes on with its method."""
 
     def __init__(self, method, cmd, world):
         self.method, self.cmd, self.world, self.polls, self.returncode = method, cmd, world, 0, None
+        self.trains_agent = not (world["work"] / "cell" / "config.json").exists()
+
+    def _train_agent(self):
+        run_dir = self.world["work"] / "cell"
+        if self.world.get("agent_fails"):
+            return
+        (run_dir / "agent" / "checkpoints" / "00000002").mkdir(parents=True, exist_ok=True)
+        (run_dir / "agent" / "metrics.jsonl").write_text("{}\n")
+        (run_dir / "config.json").write_text(json.dumps({"seeds": 2, "seed": 0}))
+        (run_dir / "agent" / "evaluation.json").write_text("{}")
 
     def _finish(self):
         w, m = self.world, self.method
-        run_dir = w["work"] / "cell"
-        if not (run_dir / "config.json").exists():  # the first method trains the agent
-            (run_dir / "agent" / "checkpoints" / "00000002").mkdir(parents=True)
-            (run_dir / "agent" / "metrics.jsonl").write_text("{}\n")
-            (run_dir / "agent" / "evaluation.json").write_text("{}")
-            (run_dir / "config.json").write_text(json.dumps({"seeds": 2, "seed": 0}))
-            (run_dir / "paper_run_id").write_text("cell-0")
         if m in ("utility", "constraint-only"):  # a UTILITY variant explains, once
             dirs = [w["work"] / f"cell+{m}" / "explain" / f"seed{i}" for i in (0, 1)]
             if not all((d / "explanation.json").exists() for d in dirs):
@@ -331,11 +336,14 @@ class _FakeProcess:
                     (d / "explanation_state" / "00000000").mkdir(parents=True)
                     (d / "explanation_state" / "00000000" / "meta.json").write_text("{}")
                     (d / "explanation.json").write_text("{}")
-        self.returncode = 1 if m == w["fail"] else 0
+        self.returncode = 1 if m == w["fail"] or (self.trains_agent and w.get("agent_fails")) \
+            else 0
 
     def poll(self):
         self.polls += 1
-        if self.polls >= 2 and self.returncode is None:
+        if self.trains_agent and self.polls == 1:
+            self._train_agent()
+        if self.polls >= (4 if self.trains_agent else 2) and self.returncode is None:
             self.world["running"].discard(self.method)
             self._finish()
         return self.returncode
@@ -351,9 +359,10 @@ class _FakeProcess:
 
 def test_jobs_runs_the_first_method_alone_then_the_others_at_once_in_lanes(tmp_path,
                                                                             monkeypatch):
-    """``--jobs``: the first method trains the agent alone; then up to ``jobs`` methods run at
-    once, each in a lane that links the agent; the UTILITY variants wait for the explanation,
-    which one of them computes; a failed method is named and the others still run."""
+    """``--jobs``: the first method trains the agent alone; once the agent exists, up to
+    ``jobs`` methods run at once (the first, going on with its method, among them), each other
+    in a lane that links the agent; the UTILITY variants wait for the explanation, which one of
+    them computes; a failed method is named and the others still run."""
     pt = load_experiment("paper_tables")
     monkeypatch.setattr(pt.time, "sleep", lambda s: None)
     work = tmp_path / "work"
@@ -373,7 +382,7 @@ def test_jobs_runs_the_first_method_alone_then_the_others_at_once_in_lanes(tmp_p
     monkeypatch.setattr(pt, "_spawn", fake_spawn)
     monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
     args = ["--task", "ant", "--seeds", "2", "--out", str(tmp_path / "out"), "--work", str(work),
-            "--name", "cell", "--keep", "--jobs", "3", "--methods", "sac", "utility",
+            "--name", "cell", "--keep", "--jobs", "4", "--methods", "sac", "utility",
             "constraint-only", "rice", "sil"]
     with pytest.raises(SystemExit, match="failed: sil"):
         pt.main(args)
@@ -381,10 +390,11 @@ def test_jobs_runs_the_first_method_alone_then_the_others_at_once_in_lanes(tmp_p
     # constraint-only waits for the explanation; the methods after it, which need none, do not.
     assert [s[0] for s in starts] == ["sac", "utility", "rice", "sil", "constraint-only"]
     sac, *lanes = starts
-    assert sac[1:5] == ("cell", 1, [], True)  # alone, in the run itself, its output here
-    assert sac[5] is None  # a lone process preallocates device memory as usual
+    assert sac[1:5] == ("cell", 4, [], True)  # alone, in the run itself, its output here
+    assert sac[5] == "false"  # it goes on beside the lanes: no process preallocates
+    assert "sac" in lanes[0][3] and "sac" in lanes[1][3]  # lanes started while it went on
     for m, name, concurrent, others, to_this_log, prealloc in lanes:
-        assert name == f"cell+{m}" and concurrent == 3 and len(others) < 3 and not to_this_log
+        assert name == f"cell+{m}" and concurrent == 4 and len(others) < 4 and not to_this_log
         assert prealloc == "false"  # several processes share the device's memory
         assert (work / f"{name}.log").read_text() == f"{m} output\n"
     # The explanation was computed once, by the first variant, and only then did the second
@@ -396,7 +406,7 @@ def test_jobs_runs_the_first_method_alone_then_the_others_at_once_in_lanes(tmp_p
                                                           "checkpoints").resolve()
     assert (lane / "agent" / "checkpoints").is_symlink()
     assert not (lane / "agent" / "metrics.jsonl").is_symlink()  # rewritten on resume: a copy
-    assert (lane / "paper_run_id").read_text() == "cell-0"
+    assert (work / "cell" / "paper_run_id").read_text() == (lane / "paper_run_id").read_text()
     # A lane left without its config.json (cut while being made) is made again.
     (lane / "config.json").unlink()
     (lane / "stray").write_text("x")
@@ -471,3 +481,25 @@ def test_merge_appends_a_device_calls_records_once_and_refuses_another_cells(tmp
     with pytest.raises(SystemExit, match="differ in delay"):
         pt.merge([other], out)
     assert len(json.loads((out / "delayed_ant.json").read_text())["runs"]) == 3
+
+
+def test_jobs_stops_when_the_first_method_fails_before_the_agent_exists(tmp_path,
+                                                                         monkeypatch):
+    """With no agent no other method can run: a first method that fails before training it
+    ends the cell at once, named, with no lane started."""
+    pt = load_experiment("paper_tables")
+    monkeypatch.setattr(pt.time, "sleep", lambda s: None)
+    work = tmp_path / "work"
+    world = {"work": work, "running": set(), "explained": [], "fail": None, "starts": [],
+             "agent_fails": True}
+
+    def fake_spawn(cmd, log, env):
+        world["starts"].append(cmd[cmd.index("--methods") + 1])
+        return _FakeProcess(world["starts"][-1], cmd, world)
+
+    monkeypatch.setattr(pt, "_spawn", fake_spawn)
+    with pytest.raises(SystemExit, match="failed: sac .*before the agent was trained"):
+        pt.main(["--task", "ant", "--seeds", "2", "--out", str(tmp_path / "out"), "--work",
+                 str(work), "--name", "cell", "--keep", "--jobs", "3", "--methods", "sac",
+                 "rice", "sil"])
+    assert world["starts"] == ["sac"]
