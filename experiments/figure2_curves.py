@@ -70,6 +70,15 @@ def reference_zero_action(path: Path | None, task: str, episode_length: int) -> 
     return float(row["return_mean"])
 
 
+def panel_title(setting: str, task: str, curves: dict) -> str:
+    """A panel's title with its seed count ("delayed hopper, 5 seeds"; "3-5 seeds" when the
+    methods' runs differ). The count goes here, not in the legend: the one legend is drawn in
+    the last panel, whose runs may have another count than the others'."""
+    counts = sorted({c["seeds"] for c in curves.values()})
+    n = str(counts[0]) if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
+    return f"{setting} {task}, {n} seed{'' if n == '1' else 's'}"
+
+
 def figure2(results: Path, setting: str, tasks: list[str], out: Path,
             reference: Path | None = None, methods: tuple[str, ...] | None = TABLE1_METHODS,
             tag: str = "") -> dict:
@@ -103,12 +112,13 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
         raise SystemExit(f"no recorded curves for setting {setting!r} under {results} (tasks "
                          f"{', '.join(tasks)}; methods {', '.join(methods or ['any'])}): run "
                          "experiments/paper_tables.py first")
+    titles = {task: panel_title(setting, task, curves) for task, curves in panels.items()}
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
     for ax, (task, curves) in zip(axes[0], panels.items(), strict=True):
         for label, c in curves.items():
             x = np.asarray(c["env_steps"]) / 1e4
             m, s = np.asarray(c["mean"]), np.asarray(c["std"])
-            ax.plot(x, m, marker="o", ms=3, label=f"{label} ({c['seeds']})")
+            ax.plot(x, m, marker="o", ms=3, label=label)
             ax.fill_between(x, m - s, m + s, alpha=0.18)
         agent = next(iter(curves.values()))["agent_mean"]
         ax.axhline(agent, color="k", ls="--", lw=1, label="SAC agent")
@@ -116,7 +126,7 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
             own = zero_lines[task]["source"].startswith("this run")
             ax.axhline(zero_lines[task]["value"], color="gray", ls=":", lw=1.2,
                        label="zero action" + ("" if own else " (reference_policies)"))
-        ax.set_title(f"{setting} {task}")
+        ax.set_title(panel_title(setting, task, curves))
         ax.set_xlabel("improvement env steps (x1e4)")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("ground-truth return (mean ± std over seeds)")
@@ -127,7 +137,8 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
     fig.savefig(out / f"{stem}.png", dpi=120)
     plt.close(fig)
     summary = {"setting": setting, "methods": list(methods) if methods is not None else None,
-               "panels": panels, "zero_action": zero_lines, "missing": missing}
+               "panels": panels, "titles": titles, "zero_action": zero_lines,
+               "missing": missing}
     (out / f"{stem}.json").write_text(json.dumps(summary, indent=1))
     return summary
 

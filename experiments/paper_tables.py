@@ -178,6 +178,9 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         "run": run_id, "device": rep.get("device"),
         "seeds": len(per_seed[rep["agent_label"]]),
         "preset": cfg["preset"],
+        # --theta-lr of the run (None: the default); such runs go to a results folder of their
+        # own (experiments/device/theta_lr.sh), not to the paper tables.
+        "theta_lr": cfg.get("theta_lr"),
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
         "agent": per_seed[rep["agent_label"]],
         # The zero-action policy on the agent's evaluation episodes (a yardstick, not a method).

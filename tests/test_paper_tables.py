@@ -123,6 +123,17 @@ def test_cell_shows_paired_differences_and_drops_a_percentage_of_an_agent_at_zer
     assert pt.cell_text(weak, is_agent=True).count("[") == 1
 
 
+def test_figure2_panel_title_names_its_own_seed_counts():
+    """The seed count is the panel's (the one legend sits in the last panel, whose runs may
+    have another count); a panel whose methods' runs differ shows the range."""
+    f2 = load_experiment("figure2_curves")
+    assert f2.panel_title("delayed", "hopper", {"a": {"seeds": 5}, "b": {"seeds": 5}}) \
+        == "delayed hopper, 5 seeds"
+    assert f2.panel_title("dense", "ant", {"a": {"seeds": 5}, "b": {"seeds": 3}}) \
+        == "dense ant, 3-5 seeds"
+    assert f2.panel_title("delayed", "ant", {"a": {"seeds": 1}}) == "delayed ant, 1 seed"
+
+
 def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(tmp_path):
     f2 = load_experiment("figure2_curves")
     curve = lambda rows: {"env_steps": [10.0, 20.0], "eval_per_seed": rows}  # noqa: E731
@@ -150,6 +161,7 @@ def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(
     assert ant["UTILITY"]["agent_mean"] == 5.0
     assert (tmp_path / "figure2_delayed.png").stat().st_size > 0
     assert json.loads((tmp_path / "figure2_delayed.json").read_text())["missing"] == ["hopper"]
+    assert s["titles"] == {"ant": "delayed ant, 2 seeds"}
     # Tables 2-3's variants get their own figure, in the order asked for, under their own name.
     s = f2.main(["--results", str(tmp_path), "--tasks", "ant", "--reference", str(ref),
                  "--methods", "shaping-only", "sac", "--tag", "ablation"])

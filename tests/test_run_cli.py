@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -141,3 +142,42 @@ def test_steady_chunk_timing_leaves_out_the_first_chunk():
                              "save_s": 1.5}, recs)
     assert t["steady_compute_s"] == 1.25 and t["save_s_per_chunk"] == 0.5
     assert t["steady_chunk_s"] == 1.75 and t["steady_s_per_env_step"] == pytest.approx(0.0175)
+
+
+def test_theta_lr_is_validated_recorded_and_reaches_the_hyperparameters(tmp_path):
+    """--theta-lr < 0 is refused before any work; a given value is in config.json and in the
+    per-seed ImproveHParams the pipeline builds (None keeps ImproveHParams's default)."""
+    from utility_jax.improve import ImproveHParams
+    from utility_jax.pipeline import PipelineConfig, improve_hparams
+    from utility_jax.presets import agent_preset, improve_preset
+
+    with pytest.raises(SystemExit, match="--theta-lr must be >= 0"):
+        run.main(TINY + ["--out", str(tmp_path), "--name", "neg", "--theta-lr", "-1e-3"])
+    assert not (tmp_path / "neg").exists()
+    d = run.main(TINY + ["--out", str(tmp_path), "--name", "t", "--theta-lr", "1e-4",
+                         "--stop-after-chunks", "1"])
+    assert json.loads((d / "config.json").read_text())["theta_lr"] == 1e-4
+    base = PipelineConfig(agent=agent_preset("sac", "tiny"), explain_preset="tiny",
+                          improve=improve_preset("tiny"))
+    hp = improve_hparams(base, [0.5, 0.25], 2)
+    np.testing.assert_allclose(hp.theta_lr, [ImproveHParams().theta_lr] * 2)
+    np.testing.assert_allclose(hp.budget, [0.5, 0.25])
+    hp = improve_hparams(dataclasses.replace(base, theta_lr=1e-4), 0.0, 3)
+    np.testing.assert_allclose(hp.theta_lr, [1e-4] * 3, rtol=1e-6)
+    assert hp.budget.shape == (3,) and hp.dual_lr.shape == (3,)
+
+
+@pytest.mark.slow
+def test_theta_lr_zero_freezes_the_shaping_and_resume_keeps_it(tmp_path):
+    """--theta-lr 0: r_theta stays r in every chunk of shaping only (with the default step it
+    moves: -0.09 and -0.14 per step on this tiny run), and a resumed run that adds a method
+    keeps the option."""
+    d = run.main(PIPE + ["--out", str(tmp_path), "--name", "z", "--methods", "shaping-only",
+                         "--theta-lr", "0"])
+    rows = [json.loads(ln) for ln in (d / "shaping-only" / "metrics.jsonl").open()]
+    assert rows and all(r["shaping_minus_r"] == 0.0 for r in rows)
+    run.main(["--resume", str(d), "--no-progress", "--methods", "shaping-only",
+              "shaping-no-diff"])
+    rows = [json.loads(ln) for ln in (d / "shaping-no-diff" / "metrics.jsonl").open()]
+    assert rows and all(r["shaping_minus_r"] == 0.0 for r in rows)
+    assert json.loads((d / "config.json").read_text())["theta_lr"] == 0.0

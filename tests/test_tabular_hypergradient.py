@@ -9,7 +9,7 @@ from jax.flatten_util import ravel_pytree
 from utility_jax.tabular import evaluation as ev
 from utility_jax.tabular import hypergradient as hg
 from utility_jax.tabular import soft
-from utility_jax.tabular.mdp import one_hot_features, random_mdp, sample_trajectories
+from utility_jax.tabular.mdp import make_mdp, one_hot_features, random_mdp, sample_trajectories
 from utility_jax.tabular.shaping import mlp_shaping
 
 S, A, GAMMA = 6, 3, 0.9
@@ -82,6 +82,31 @@ def test_hypergradients_match_central_differences(seed, active, record_property)
     # the three are the same quantity: they agree far below the finite-difference error
     assert _rel(grads["surrogate"], grads["lemma2"]) <= 1e-11
     assert _rel(grads["implicit"], grads["lemma2"]) <= 1e-11
+
+
+@pytest.mark.parametrize("active", [True, False], ids=["active", "slack"])
+def test_hypergradients_match_central_differences_in_a_terminating_mdp(active):
+    """Episodes that end (hopper, walker2d and ant terminate when they fall): P(.|s, a) sums to
+    1 - p_term(s, a), and no reward, shaped or not, is paid after the end. There a constant
+    offset of r_theta changes the policy (a negative one makes ending early pay), so theta
+    carries an offset feature; all three hypergradients still equal the finite difference, and
+    the offset's component is far from 0 (without the ends it is 0 to 1e-9: a constant shift
+    leaves the soft-optimal policy unchanged)."""
+    base = random_mdp(jax.random.PRNGKey(3), S, A, GAMMA)
+    p_term = jax.random.uniform(jax.random.PRNGKey(43), (S, A), minval=0.05, maxval=0.5)
+    mdp = make_mdp(base.P * (1.0 - p_term)[..., None], base.P0, base.r, base.gamma)
+    r_hat = jax.random.uniform(jax.random.PRNGKey(13), (S, A))
+    phi = jnp.stack([mdp.r, mdp.r - r_hat, jnp.ones((S, A))], -1)  # (r, r - r_hat, offset)
+    theta = jnp.array([1.0, 0.0, 0.0]) + 0.3 * jax.random.normal(jax.random.PRNGKey(23), (3,))
+    c = jnp.zeros(S * A).at[jnp.array([2, 9, 14])].set(1.0).reshape(S, A)
+    pi0 = jnp.exp(soft.soft_policy(soft.solve_soft_q(mdp, phi @ theta)))
+    b = (0.5 if active else 1.5) * ev.expected_return(mdp, pi0, c)
+    lam, grads = _all_gradients(mdp, phi, theta, c, b)
+    assert (float(lam) > 1e-3) if active else (float(lam) == 0.0), lam
+    fd = _central_difference(mdp, phi, theta, c, b)
+    assert abs(float(fd[2])) > 0.1 * float(jnp.linalg.norm(fd)), fd  # the offset matters
+    for method in METHODS:
+        assert _rel(grads[method], fd) <= TOL, (method, _rel(grads[method], fd))
 
 
 def test_lemma2_without_c_pi_is_wrong_when_active():

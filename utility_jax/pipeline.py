@@ -145,6 +145,9 @@ class PipelineConfig:
     """Which policy of the agent the demonstrations show: ``deterministic`` (the policy whose
     ground-truth return is reported as the agent's, tanh of the mean for SAC) or ``stochastic``
     (its sampled actions, the behaviour it was trained with). See docs/explain.md."""
+    theta_lr: float | None = None
+    """Adam step of the outer ascent on theta for the shaped variants (None: ImproveHParams's
+    default, 1e-3)."""
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -302,6 +305,16 @@ def _run_baseline(env, cfg: PipelineConfig, ccfg: Any, method: str, ts, out_dir:
                       desc=METHOD_LABELS[method], mesh=mesh)[2]
 
 
+def improve_hparams(cfg: PipelineConfig, budgets, seeds: int) -> ImproveHParams:
+    """The improvement's hyperparameters, one row per seed: ImproveHParams's defaults, the
+    per-seed cost budgets ``budgets`` ([seeds] or a scalar) and ``cfg.theta_lr`` when set."""
+    over = {} if cfg.theta_lr is None else {"theta_lr": cfg.theta_lr}
+    hp = ImproveHParams()._replace(budget=0.0, **over)
+    hps = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32),
+                                                            (seeds,)), hp)
+    return hps._replace(budget=jnp.broadcast_to(jnp.asarray(budgets, jnp.float32), (seeds,)))
+
+
 def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, seeds: int,
                     progress: bool = True, checkpoint_every: int = 1, log=print,
                     mesh=None) -> dict:
@@ -354,14 +367,12 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
             else:
                 ctx = _stack([ImproveContext.from_explanation(e) for e in explanations])
                 b = budgets
-            hps = jax.tree_util.tree_map(
-                lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (seeds,)),
-                ImproveHParams()._replace(budget=0.0))
-            hps = hps._replace(budget=jnp.asarray(b, jnp.float32))
+            hps = improve_hparams(cfg, b, seeds)
             method_budgets[method] = np.asarray(b).tolist()
             log(f"[utility_jax] {label} (variant {icfg.variant}): {icfg.sac.total_env_steps} env "
                 f"steps from pi_hat" + (f", budget b = {np.round(b, 4).tolist()}"
-                                        if icfg.constrained else ""))
+                                        if icfg.constrained else "")
+                + (f", theta_lr {float(hps.theta_lr[0]):g}" if icfg.shaped else ""))
             timings[method] = run_chunks(
                 jax.jit(jax.vmap(improver.init)),
                 jax.jit(jax.vmap(improver.chunk), donate_argnums=(0,)),

@@ -88,6 +88,10 @@ class RunArgs:
     budget_reference: Literal["pi_hat", "demos"] = "pi_hat"
     """Whose J_c the budget is a fraction of: pi_hat (the stochastic imitation policy the
     improvement starts from, on fresh episodes) or demos (the agent's demonstrations)."""
+    theta_lr: Optional[float] = None
+    """Adam step of UTILITY's outer ascent on theta, the shaping reward's parameters (utility,
+    shaping-only, shaping-no-diff; default ImproveHParams.theta_lr, 1e-3). 0 freezes the shaping
+    at r_theta = r. Kept by --resume."""
     demo_policy: Literal["deterministic", "stochastic"] = "deterministic"
     """Which policy of the agent is demonstrated to the explanation: deterministic (the one whose
     return is reported as the agent's) or stochastic (its sampled actions, as in training)."""
@@ -105,6 +109,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
         "agent_algo": args.agent_algo, "improve_chunks": args.improve_chunks,
         "budget_fraction": args.budget_fraction, "budget_reference": args.budget_reference,
         "demo_policy": args.demo_policy, "agent_only": args.agent_only,
+        "theta_lr": args.theta_lr,
         "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
         "backend": jax.default_backend(),
@@ -165,7 +170,7 @@ def main(argv: list[str] | None = None) -> Path:
     if args.resume is not None:
         saved = _check_resume(Path(args.resume), args)
         for field in ("task", "delay", "episode_length", "seeds", "seed", "budget_fraction",
-                      "budget_reference", "improve_chunks"):
+                      "budget_reference", "improve_chunks", "theta_lr"):
             if field in saved:
                 setattr(args, field, saved[field])
         # Run directories from before --demo-policy demonstrated the stochastic policy.
@@ -201,6 +206,8 @@ def main(argv: list[str] | None = None) -> Path:
         raise SystemExit("--seeds must be >= 1")
     if args.improve_chunks is not None and args.improve_chunks < 1:
         raise SystemExit("--improve-chunks must be >= 1")
+    if args.theta_lr is not None and not args.theta_lr >= 0:
+        raise SystemExit(f"--theta-lr must be >= 0 (got {args.theta_lr}); 0 freezes the shaping")
     cfg.validate()
     if not args.agent_only:
         try:
@@ -310,7 +317,7 @@ def main(argv: list[str] | None = None) -> Path:
                           budget_reference=args.budget_reference,
                           methods=check_methods(args.methods, args.agent_algo),
                           agent_algo=args.agent_algo, method_preset=preset,
-                          demo_policy=args.demo_policy)
+                          demo_policy=args.demo_policy, theta_lr=args.theta_lr)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,
                           progress=args.progress, checkpoint_every=args.checkpoint_every,
                           mesh=mesh)
