@@ -423,8 +423,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
 
             imp0 = improvers[m0]
             ctx0 = _stack([ImproveContext.from_explanation(e) for e in explanations])
-            hps0 = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32),
-                                                                     (seeds,)), ImproveHParams())
+            hps0 = improve_hparams(cfg, 0.0, seeds)  # for the state's shapes only
             from utility_jax.sharding import placed_like
 
             tmpl = placed_like(jax.eval_shape(jax.vmap(imp0.init), seed_keys(seed, seeds), hps0,
