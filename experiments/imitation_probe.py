@@ -5,7 +5,9 @@ demonstrations with it (deterministic black box), then for each variant runs onl
 Monte-Carlo stage) and records the imitation metrics of ``MLIRL.imitation_metrics``: pi_hat's
 deterministic return, the log-likelihood of D (uniform: -A log 2) and the action error (zero
 action for reference). Variants: number of ML-IRL iterations, behaviour-cloning warm start, reward
-steps per iteration. Writes JSON after every variant.
+steps per iteration. Writes JSON after every variant; a rerun with the same ``--out``, agent run,
+seed and demonstrations skips the variants that file already holds (a probe cut short by a
+device call's limit goes on in the next call).
 
     python experiments/imitation_probe.py --agent-run runs/ant-cpu-3seeds --preset cpu \\
         --variants base it120 bc1000 bc1000_it120 --out results/cpu/imitation/ant.json
@@ -90,7 +92,15 @@ def main(argv=None) -> dict:
            "preset": a.preset, "seed": a.seed, "commit": git_commit(),
            "stochastic_demos": a.stochastic_demos,
            "device": jax.devices()[0].device_kind, "variants": {}}
+    same = ("agent_run", "task", "num_demos", "preset", "seed", "stochastic_demos")
+    if a.out.exists():
+        old = json.loads(a.out.read_text())
+        if all(old.get(k) == res[k] for k in same):
+            res["variants"] = old.get("variants", {})
     for name in a.variants:
+        if name in res["variants"]:
+            print(f"[imitation] {name}: already in {a.out}, skipped", flush=True)
+            continue
         cfg = irl_config(base, VARIANTS[name])
         irl = MLIRL(cfg, env)
         t = time.perf_counter()

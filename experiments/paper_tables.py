@@ -16,6 +16,10 @@ short keeps the methods it finished.
     python experiments/paper_tables.py --render
     # Add a device call's records (fetched to DIR/paper) to results/paper, then render:
     python experiments/paper_tables.py --merge DIR/paper
+    # Records from before session 44: add every seed's explanation metrics (pi_hat's return,
+    # the column "pi_hat (UTILITY's start)") from the call's run directories, then render:
+    mkdir /tmp/runs && tar xzf DIR/runs.tgz -C /tmp/runs
+    python experiments/paper_tables.py --add-explanations /tmp/runs
 
 Settings: ``delayed`` (delay 20, T=100; Tables 1-3), ``dense`` (delay 0, T=100; Tables 6, 8, 9),
 ``delayed1000`` / ``dense1000`` (T=1000; Table 7). ``--agent-algo ppo`` / ``td3`` trains that
@@ -69,6 +73,13 @@ TABLES = {
 }
 """Rendered tables: setting (``setting:algo`` for a PPO / TD3 agent) and method columns (the
 agent's column is always first)."""
+
+PI_HAT = "pi_hat (UTILITY's start)"
+"""Column of the explanation's policy pi_hat, from which UTILITY and its variants start (they
+have no access to the agent's parameters, DESIGN.md): its deterministic return on fresh episodes
+of the explanation stage, per seed, from the records that carry ``explanation_per_seed`` (a
+UTILITY variant's, since session 44, or added by ``--add-explanations``). Compared with the agent
+by seed, not with SAC continued."""
 
 PAPER_ROW_PREFIX = {"delayed1000": "delayed_", "dense1000": "dense_"}
 """Prefix of a task's row in the paper's Table 7, which holds two settings."""
@@ -181,6 +192,8 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         # --theta-lr of the run (None: the default); such runs go to a results folder of their
         # own (experiments/device/theta_lr.sh), not to the paper tables.
         "theta_lr": cfg.get("theta_lr"),
+        # --critic-warmup-updates of the run (None: the default), likewise kept apart.
+        "critic_warmup_updates": cfg.get("critic_warmup_updates"),
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
         "agent": per_seed[rep["agent_label"]],
         # The zero-action policy on the agent's evaluation episodes (a yardstick, not a method).
@@ -193,6 +206,8 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         "stage_wall_s": rep["stage_wall_s"], "improve_env_steps": rep["improve_env_steps"],
         "baseline_env_steps": rep["baseline_env_steps"], "method_budgets": rep["method_budgets"],
         "explanation": rep.get("explanation", {}), "agent_config": cfg["agent"],
+        # {metric: [per seed]} of the explanation (UTILITY's variants; {} for the others).
+        "explanation_per_seed": rep.get("explanation_per_seed", {}),
         # Each stage's split of init, first chunk (with its compile) and steady chunks.
         "stage_timing": rep.get("stage_timing", {}),
         # Methods that ran at once on the device (1: alone); Table 10 compares only lone runs.
@@ -419,6 +434,43 @@ def merge(sources: list[Path], out: Path) -> dict[str, int]:
     return added
 
 
+def add_explanations(out: Path, run_roots: list[Path]) -> int:
+    """Fill ``explanation_per_seed`` of the UTILITY-variant records under ``out`` that lack it
+    (recorded before session 44) from the run directories under ``run_roots`` (e.g. a device
+    call's runs.tgz, unpacked): the directory whose ``paper_run_id`` is the record's ``run`` id,
+    with ``explain/seed<i>/explanation.json`` for each of the record's seeds. Records whose run is
+    not found are left as they are. Returns the number of records filled."""
+    from utility_jax.pipeline import UTILITY_VARIANTS, per_seed_metrics
+    from utility_jax.report.metrics import write_json
+
+    found: dict[str, dict] = {}  # run id -> {metric: [per seed]}
+    for root in run_roots:
+        for id_file in sorted(Path(root).rglob("paper_run_id")):
+            files = sorted((id_file.parent / "explain").glob("seed*/explanation.json"),
+                           key=lambda f: int(f.parent.name[len("seed"):]))
+            run_id = id_file.read_text().strip()
+            if files and run_id not in found:
+                found[run_id] = per_seed_metrics(
+                    [json.loads(f.read_text()).get("metrics", {}) for f in files])
+    filled = 0
+    for f in sorted(out.glob("*_*.json")):
+        data = json.loads(f.read_text())
+        changed = False
+        for r in data.get("runs", []) if isinstance(data, dict) else []:
+            per_seed = found.get(r.get("run"))
+            if (r.get("explanation_per_seed") or not per_seed
+                    or not any(m in UTILITY_VARIANTS for m in r["methods"])
+                    or len(next(iter(per_seed.values()))) != r["seeds"]):
+                continue
+            r["explanation_per_seed"] = per_seed
+            changed, filled = True, filled + 1
+        if changed:
+            with _locked(out):
+                write_json(f, data)
+    print(f"[paper_tables] explanation_per_seed added to {filled} records under {out}", flush=True)
+    return filled
+
+
 def collect(out: Path) -> dict:
     """{table_key: {task: {label: {"final": [...], "agent": [...], "wall_s": float,
     "continued": [...] | None, "steady_s": float | None, ...}}}} from every results file under
@@ -446,6 +498,9 @@ def collect(out: Path) -> dict:
             cells[agent_column(key)] = {"final": r["agent"], "agent": r["agent"]}  # the latest
             if r.get("zero_action"):  # the yardstick, on the same evaluation episodes
                 cells[ZERO_ACTION] = {"final": r["zero_action"], "agent": r["agent"]}
+            pi_hat = (r.get("explanation_per_seed") or {}).get("pi_hat_return")
+            if pi_hat:
+                cells[PI_HAT] = {"final": pi_hat, "agent": r["agent"], "run": r.get("run")}
             for m, v in r["methods"].items():
                 cells[v["label"]] = {"final": v["final_per_seed"], "agent": r["agent"],
                                      "continued": cont, "wall_s": v["wall_s"],
@@ -455,6 +510,8 @@ def collect(out: Path) -> dict:
                                      "alone": sac_alone and r.get("concurrent", 1) == 1,
                                      "commit": r["commit"], "device": r["device"],
                                      "command": r["command"]}
+        if PI_HAT in cells and d["runs"] and cells[PI_HAT]["run"] != d["runs"][-1].get("run"):
+            del cells[PI_HAT]  # an older run's pi_hat: not the agent in the agent's column
     return table
 
 
@@ -528,11 +585,58 @@ def paper_row(title: str, setting: str, task: str, cols: list[str]) -> list[str]
     return out
 
 
+def start_table(out: Path) -> list[str]:
+    """Markdown lines of a table (not one of the paper's) of where UTILITY's variants start:
+    per results file, the latest run with per-seed explanation numbers, its agent, pi_hat, and
+    each UTILITY variant's seed-mean return at its first evaluation (after one improvement
+    chunk; the env steps are in the header) and at the end. [] when no run has pi_hat's return.
+    """
+    from utility_jax.pipeline import METHOD_LABELS, UTILITY_VARIANTS
+
+    rows, first_steps = [], set()
+    for f in sorted(out.glob("*_*.json")):
+        d = json.loads(f.read_text())
+        runs = d.get("runs", []) if isinstance(d, dict) else []
+        with_pi = [r for r in runs if (r.get("explanation_per_seed") or {}).get("pi_hat_return")]
+        if not with_pi:
+            continue
+        run_id = with_pi[-1].get("run")
+        recs = [r for r in runs if r.get("run") == run_id]
+        cells = {}
+        for r in recs:
+            for m, v in r["methods"].items():
+                curve = v.get("curve") or {}
+                if m not in UTILITY_VARIANTS or not curve.get("eval_per_seed"):
+                    continue
+                first = float(np.mean([c[0] for c in curve["eval_per_seed"]]))
+                first_steps.add(int(curve["env_steps"][0]))
+                cells[METHOD_LABELS[m]] = f"{first:.1f} → {np.mean(v['final_per_seed']):.1f}"
+        pi_hat = with_pi[-1]["explanation_per_seed"]["pi_hat_return"]
+        name = f"{d['setting']} {d['task']}" + (f" ({d['agent_algo']})"
+                                                 if d.get("agent_algo", "sac") != "sac" else "")
+        rows.append((name, float(np.mean(with_pi[-1]["agent"])), float(np.mean(pi_hat)), cells))
+    if not rows:
+        return []
+    cols = [METHOD_LABELS[m] for m in UTILITY_VARIANTS if any(METHOD_LABELS[m] in r[3]
+                                                                for r in rows)]
+    steps = ", ".join(f"{s:,}" for s in sorted(first_steps))
+    lines = [f"### Where UTILITY's variants start (not a paper table; seed means: first "
+             f"evaluation, after {steps} env steps → final)", "",
+             "| setting, task | agent | pi_hat | " + " | ".join(cols) + " |",
+             "|---" * (len(cols) + 3) + "|"]
+    lines += [f"| {n} | {a:.1f} | {p:.1f} | " + " | ".join(c.get(k, "—") for k in cols) + " |"
+              for n, a, p, c in rows]
+    return lines + [""]
+
+
 def render(out: Path) -> str:
     """Markdown of every table with data under ``out`` (each cell: see `cell_text`; every method
     is compared with the agent and SAC continued of its own run, paired by seed). Under each of
     our rows, the paper's row of the same task where its text has one (`paper_row`; it used gym
     MuJoCo, so compare its changes over its agent, not absolute returns)."""
+    from utility_jax.pipeline import METHOD_LABELS, UTILITY_VARIANTS
+
+    utility_columns = {METHOD_LABELS[m] for m in UTILITY_VARIANTS}
     data = collect(out)
     lines: list[str] = []
     for title, (setting, cols) in TABLES.items():
@@ -540,8 +644,11 @@ def render(out: Path) -> str:
         if not cells:
             continue
         has_zero = any(ZERO_ACTION in row for row in cells.values())
+        has_pi_hat = (any(PI_HAT in row for row in cells.values())
+                      and any(c in utility_columns for c in cols))
         agent_col = agent_column(setting)
-        cols = [agent_col] + ([ZERO_ACTION] if has_zero else []) + cols
+        cols = ([agent_col] + ([ZERO_ACTION] if has_zero else [])
+                + ([PI_HAT] if has_pi_hat else []) + cols)
         lines += [f"### {title}", "", "| task | " + " | ".join(cols) + " |",
                   "|---" * (len(cols) + 1) + "|"]
         has_paper = False
@@ -561,6 +668,9 @@ def render(out: Path) -> str:
         if not has_paper:
             lines += ["", "The paper's text has no numbers for these rows "
                       "(`experiments/paper_numbers.py`)."]
+        if has_pi_hat:
+            lines += ["", f"{PI_HAT}: the explanation's policy, where UTILITY and its variants",
+                      "start; deterministic, on fresh episodes of the explanation stage."]
         lines.append("")
     # Table 10: wall time of each method's stage relative to SAC continued (same runs), and the
     # same ratio per env step of the chunks after the first (compile excluded) where recorded.
@@ -587,6 +697,7 @@ def render(out: Path) -> str:
                   "| setting, task | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
         lines += [f"| {n} | " + " | ".join(r.get(c, "—") for c in cols) + " |" for n, r in rows]
         lines.append("")
+    lines += start_table(out)
     return "\n".join(lines)
 
 
@@ -616,13 +727,19 @@ def main(argv: list[str] | None = None) -> None:
                    help="append the records of these results files (or folders of them, e.g. a "
                         "device call's paper/) to those under --out, skipping ones already there, "
                         "then render")
+    p.add_argument("--add-explanations", nargs="+", type=Path, default=None, metavar="RUNS",
+                   help="fill the per-seed explanation metrics (pi_hat's return, ...) of records "
+                        "from before they were recorded, from these folders of run directories "
+                        "(e.g. an unpacked runs.tgz), then render")
     p.add_argument("extra", nargs="*", help="more `utility_jax.run` options, after --")
     a = p.parse_args(argv)
     if a.jobs < 1:
         p.error("--jobs must be >= 1")
     if a.merge:
         merge(a.merge, a.out)
-    if a.render or a.merge:
+    if a.add_explanations:
+        add_explanations(a.out, a.add_explanations)
+    if a.render or a.merge or a.add_explanations:
         md = render(a.out)
         print(md)
         (a.out / "tables.md").write_text(md)

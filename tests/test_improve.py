@@ -236,6 +236,39 @@ def _init_only(variant, hp):
     return imp, jax.jit(imp.init)(jax.random.PRNGKey(1), hp, CTX)
 
 
+def test_critic_warmup_fits_the_critic_and_leaves_pi_hat_and_the_buffer_alone():
+    """critic_warmup_updates > 0: after init the actor is still exactly pi_hat and the buffer
+    the same pi_hat steps, while the SAC critic's soft Bellman residual on that buffer fell
+    (against its moving target, so by a quarter here, not to 0)."""
+    from utility_jax.agents.replay import buffer_sample
+    from utility_jax.agents.sac import critic_loss
+
+    global CTX
+    CTX = CTX or _ctx()
+    hp = ImproveHParams(budget=0.1, dual_lr=1.0)
+    states = {}
+    for n in (0, 200):
+        imp = Improver(ImproveConfig(sac=SCFG, eval_critic_hidden=(16, 16),
+                                     critic_warmup_updates=n), ENV, _rhat, _cost_left_half)
+        states[n] = jax.jit(imp.init)(jax.random.PRNGKey(1), hp, CTX)
+    cold, warm = states[0], states[200]
+    for a, b in zip(jax.tree_util.tree_leaves(CTX.actor),
+                    jax.tree_util.tree_leaves(warm.sac.actor), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(jax.tree_util.tree_leaves(cold.buffer), jax.tree_util.tree_leaves(warm.buffer),
+                    strict=True):
+        np.testing.assert_array_equal(a, b)
+
+    def residual(st):
+        batch = buffer_sample(st.buffer, jax.random.PRNGKey(7), 256)
+        reward, _ = imp.reward_and_cost(st.theta, st.lam, CTX, batch.obs, batch.action,
+                                        batch.reward)
+        return float(critic_loss(st.sac.critic, st.sac, imp.nets, batch,
+                                 hp.sac.reward_scale * reward, jax.random.PRNGKey(8))[0])
+
+    assert residual(warm) < 0.8 * residual(cold)  # 3.7 vs 5.0 when written
+
+
 def test_hypergradient_sample_is_the_gradient_the_iteration_ascends():
     hp = ImproveHParams(budget=0.1, dual_lr=1.0)
     imp, st0 = _init_only("utility", hp)

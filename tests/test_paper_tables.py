@@ -202,6 +202,56 @@ def test_render_shows_the_zero_action_column_only_where_a_run_recorded_it(tmp_pa
     assert zero_cell.strip().startswith("85.0 ± 7.1") and "vs agent" not in zero_cell
 
 
+def _utility_run(run_id, agent, extra=None):
+    return {"run": run_id, "seeds": len(agent), "agent": agent, "commit": "a", "device": "cpu",
+            "command": "c", "stage_wall_s": {"utility": 2.0}, **(extra or {}),
+            "methods": {"utility": {"label": "UTILITY", "final_per_seed": [0.0] * len(agent),
+                                    "wall_s": 2.0}}}
+
+
+def test_add_explanations_fills_old_records_and_render_shows_pi_hat_of_the_latest_run(tmp_path):
+    """Records from before explanation_per_seed get it from the run directory whose
+    paper_run_id is theirs (other runs and complete records untouched); the pi_hat column shows
+    the latest run's, paired with its agent, and is dropped when the latest run has none."""
+    pt = load_experiment("paper_tables")
+    out, runs = tmp_path / "paper", tmp_path / "runs"
+    out.mkdir()
+    done = {"explanation_per_seed": {"pi_hat_return": [5.0, 6.0]}}
+    f = out / "delayed_ant.json"
+    f.write_text(json.dumps({"task": "ant", "setting": "delayed", "runs": [
+        _utility_run("old-1", [1.0, 3.0], done), _utility_run("other-2", [1.0, 3.0]),
+        _utility_run("new-3", [10.0, 30.0])]}))
+    curve = {"env_steps": [100.0, 200.0], "eval_per_seed": [[1.0, 2.0], [3.0, 4.0]]}
+    assert pt.PI_HAT not in pt.render(out)  # the latest run has no explanation numbers
+    data = json.loads(f.read_text())
+    data["runs"][2]["methods"]["utility"]["curve"] = curve
+    f.write_text(json.dumps(data))
+    d = runs / "new" / "delayed_ant_s2"
+    for seed, ret in enumerate([12.0, 20.0]):
+        (d / "explain" / f"seed{seed}").mkdir(parents=True)
+        (d / "explain" / f"seed{seed}" / "explanation.json").write_text(
+            json.dumps({"metrics": {"pi_hat_return": ret, "q_r2_heldout": 0.5, "note": "x"}}))
+    (d / "paper_run_id").write_text("new-3")
+    assert pt.add_explanations(out, [runs]) == 1
+    recs = json.loads(f.read_text())["runs"]
+    assert recs[0]["explanation_per_seed"] == done["explanation_per_seed"]
+    assert "explanation_per_seed" not in recs[1]
+    assert recs[2]["explanation_per_seed"] == {"pi_hat_return": [12.0, 20.0],
+                                               "q_r2_heldout": [0.5, 0.5]}
+    assert pt.add_explanations(out, [runs]) == 0  # done once
+    md = pt.render(out).splitlines()
+    header = next(ln for ln in md if ln.startswith("| task |"))
+    cols = [c.strip() for c in header.strip("|").split("|")]
+    assert cols[:3] == ["task", "SAC agent", pt.PI_HAT]
+    cell = next(ln for ln in md if ln.startswith("| ant |")).strip("|").split("|")[2]
+    # 16.0 ± 5.7; paired with the agent (10, 30): differences +2 and -10.
+    assert cell.strip().startswith("16.0 ± 5.7") and "-4.0" in cell and "vs continued" not in cell
+    # The start table: agent 20, pi_hat 16, UTILITY's first evaluation (1 + 3) / 2 -> final 0.
+    start = md[md.index(next(ln for ln in md if ln.startswith("### Where UTILITY"))):]
+    assert "after 100 env steps" in start[0]
+    assert "| delayed ant | 20.0 | 16.0 | 2.0 → 0.0 |" in start
+
+
 def test_table10_adds_the_steady_ratio_where_the_runs_recorded_stage_timing(tmp_path):
     """Table 10 divides each stage's wall time by its run's SAC continued's; where both records
     carry `stage_timing`, it also gives the ratio per env step of the chunks after the first

@@ -52,8 +52,9 @@ def test_run_methods_list_runs_each_method_and_reports_it(tmp_path):
     assert len(rep["method_budgets"]["rice-constraint"]) == 2
     assert all(b >= 0.0 for b in rep["method_budgets"]["rice-constraint"])
     assert all(len(v) == 2 for v in rep["final_returns_per_seed"].values())
-    for i in (0, 1):  # the vmapped explanation wrote one report per seed
-        assert (d / "explain" / f"seed{i}" / "explanation.json").exists()
+    for i in (0, 1):  # the vmapped explanation wrote one report per seed, each in report.json
+        ex = json.loads((d / "explain" / f"seed{i}" / "explanation.json").read_text())
+        assert rep["explanation_per_seed"]["pi_hat_return"][i] == ex["metrics"]["pi_hat_return"]
     assert "shaping.png" not in (d / "report.md").read_text()
     assert set(rep["wall_ratio_vs_sac_continued"]) == {"LIR", "RICE+constraint"}
     # Resuming the finished run reruns nothing and reports the same numbers.

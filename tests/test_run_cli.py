@@ -98,7 +98,7 @@ def test_help_documents_every_option(capsys):
         run.main(["--help"])
     out = capsys.readouterr().out
     for opt in ("--task", "--seeds", "--resume", "--preset", "--delay", "--episode-length",
-                "--demo-policy"):
+                "--demo-policy", "--theta-lr", "--critic-warmup-updates"):
         assert opt in out
     assert jax.default_backend() == "cpu"
 
@@ -165,6 +165,23 @@ def test_theta_lr_is_validated_recorded_and_reaches_the_hyperparameters(tmp_path
     hp = improve_hparams(dataclasses.replace(base, theta_lr=1e-4), 0.0, 3)
     np.testing.assert_allclose(hp.theta_lr, [1e-4] * 3, rtol=1e-6)
     assert hp.budget.shape == (3,) and hp.dual_lr.shape == (3,)
+
+
+def test_critic_warmup_updates_is_validated_recorded_and_reaches_the_improve_config(tmp_path):
+    """--critic-warmup-updates < 0 is refused before any work; a given value is in config.json
+    and in the improvement stage's ImproveConfig (None keeps the preset's 0)."""
+    with pytest.raises(SystemExit, match="--critic-warmup-updates must be >= 0"):
+        run.main(TINY + ["--out", str(tmp_path), "--name", "neg", "--critic-warmup-updates", "-1"])
+    assert not (tmp_path / "neg").exists()
+    d = run.main(TINY + ["--out", str(tmp_path), "--name", "w", "--critic-warmup-updates", "64",
+                         "--stop-after-chunks", "1"])
+    assert json.loads((d / "config.json").read_text())["critic_warmup_updates"] == 64
+    assert run.improve_config("tiny", run.RunArgs()).critic_warmup_updates == 0
+    args = run.RunArgs(critic_warmup_updates=64, improve_chunks=3)
+    icfg = run.improve_config("tiny", args)
+    assert icfg.critic_warmup_updates == 64
+    per_chunk = icfg.sac.steps_per_chunk * icfg.env_steps_per_iteration
+    assert icfg.sac.total_env_steps == icfg.sac.learning_starts + 3 * per_chunk
 
 
 @pytest.mark.slow

@@ -163,6 +163,17 @@ def _per_seed(records: list[dict], seeds: int) -> list[float]:
     return [float(r["eval_return"]) for r in records if r["chunk"] == last][:seeds]
 
 
+def per_seed_metrics(metrics: list[dict]) -> dict[str, list[float]]:
+    """{metric: [value of seed 0, seed 1, ...]} of the numeric metrics that every seed's
+    explanation metrics (``metrics``, one dict per seed) have; {} for no seeds."""
+    if not metrics:
+        return {}
+    keys = [k for k, v in metrics[0].items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool)
+            and all(k in m for m in metrics)]
+    return {k: [float(m[k]) for m in metrics] for k in keys}
+
+
 def _improvement_curve(records: list[dict], start_steps: float) -> dict:
     """A method's evaluation curve for the report: {"env_steps": [C] env steps of its own since
     it started (``start_steps`` subtracted from the recorded counter), "eval_per_seed": [S][C]
@@ -463,6 +474,8 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
         "explanation": ({k: v for k, v in ex0.metrics.items()
                          if isinstance(v, (int, float)) and not isinstance(v, bool)}
                         if ex0 is not None else {}),
+        # Every seed's numbers: UTILITY's variants start from each seed's own pi_hat.
+        "explanation_per_seed": per_seed_metrics([e.metrics for e in explanations]),
         "stage_wall_s": {k: round(v, 1) for k, v in walls.items()},
         "curves": {label: _improvement_curve(recs, agent_steps if label == method_label(
             "sac", cfg.agent_algo) else 0.0) for label, recs in records.items()},

@@ -92,12 +92,32 @@ class RunArgs:
     """Adam step of UTILITY's outer ascent on theta, the shaping reward's parameters (utility,
     shaping-only, shaping-no-diff; default ImproveHParams.theta_lr, 1e-3). 0 freezes the shaping
     at r_theta = r. Kept by --resume."""
+    critic_warmup_updates: Optional[int] = None
+    """Critic-only updates (SAC critic, Q_r, Q_c; actor frozen at pi_hat) after the improvement
+    stage's pi_hat warm-up collection, before its first actor update (UTILITY and its variants;
+    default ImproveConfig.critic_warmup_updates, 0). Kept by --resume."""
     demo_policy: Literal["deterministic", "stochastic"] = "deterministic"
     """Which policy of the agent is demonstrated to the explanation: deterministic (the one whose
     return is reported as the agent's) or stochastic (its sampled actions, as in training)."""
     agent_only: bool = False
     """Run only the agent and evaluate stages. A resumed --agent-only run stays one unless
     --no-agent-only is given, which goes on to the explanation and improvement stages."""
+
+
+def improve_config(preset: str, args: RunArgs):
+    """The improvement stage's ImproveConfig: the preset's, with --improve-chunks and
+    --critic-warmup-updates applied where given; validated."""
+    from utility_jax.presets import improve_preset
+
+    icfg = improve_preset(preset)
+    if args.improve_chunks is not None:
+        per = icfg.sac.steps_per_chunk * icfg.env_steps_per_iteration
+        icfg = dataclasses.replace(icfg, sac=dataclasses.replace(
+            icfg.sac, total_env_steps=icfg.sac.learning_starts + args.improve_chunks * per))
+    if args.critic_warmup_updates is not None:
+        icfg = dataclasses.replace(icfg, critic_warmup_updates=args.critic_warmup_updates)
+    icfg.validate()
+    return icfg
 
 
 def _config_record(args: RunArgs, preset: str, cfg) -> dict:
@@ -109,7 +129,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
         "agent_algo": args.agent_algo, "improve_chunks": args.improve_chunks,
         "budget_fraction": args.budget_fraction, "budget_reference": args.budget_reference,
         "demo_policy": args.demo_policy, "agent_only": args.agent_only,
-        "theta_lr": args.theta_lr,
+        "theta_lr": args.theta_lr, "critic_warmup_updates": args.critic_warmup_updates,
         "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
         "backend": jax.default_backend(),
@@ -170,7 +190,8 @@ def main(argv: list[str] | None = None) -> Path:
     if args.resume is not None:
         saved = _check_resume(Path(args.resume), args)
         for field in ("task", "delay", "episode_length", "seeds", "seed", "budget_fraction",
-                      "budget_reference", "improve_chunks", "theta_lr"):
+                      "budget_reference", "improve_chunks", "theta_lr",
+                      "critic_warmup_updates"):
             if field in saved:
                 setattr(args, field, saved[field])
         # Run directories from before --demo-policy demonstrated the stochastic policy.
@@ -208,6 +229,9 @@ def main(argv: list[str] | None = None) -> Path:
         raise SystemExit("--improve-chunks must be >= 1")
     if args.theta_lr is not None and not args.theta_lr >= 0:
         raise SystemExit(f"--theta-lr must be >= 0 (got {args.theta_lr}); 0 freezes the shaping")
+    if args.critic_warmup_updates is not None and args.critic_warmup_updates < 0:
+        raise SystemExit("--critic-warmup-updates must be >= 0 "
+                         f"(got {args.critic_warmup_updates})")
     cfg.validate()
     if not args.agent_only:
         try:
@@ -303,15 +327,9 @@ def main(argv: list[str] | None = None) -> Path:
 
     # Stages: explain -> methods -> report ----------------------------------------------
     from utility_jax.pipeline import PipelineConfig, run_after_agent
-    from utility_jax.presets import improve_preset
     from utility_jax.report.pipeline_report import write_report
 
-    icfg = improve_preset(preset)
-    if args.improve_chunks is not None:
-        per = icfg.sac.steps_per_chunk * icfg.env_steps_per_iteration
-        icfg = dataclasses.replace(icfg, sac=dataclasses.replace(
-            icfg.sac, total_env_steps=icfg.sac.learning_starts + args.improve_chunks * per))
-    icfg.validate()
+    icfg = improve_config(preset, args)
     pcfg = PipelineConfig(agent=cfg, explain_preset=preset, improve=icfg,
                           budget_fraction=args.budget_fraction,
                           budget_reference=args.budget_reference,

@@ -100,6 +100,18 @@ def _fmt(mean_std):
     return f"{mean_std[0]:.2f} ± {mean_std[1]:.2f}"
 
 
+def explanation_table(per_seed: dict[str, list[float]]) -> list[str]:
+    """Markdown lines of a table with one row per explanation metric: its value for every seed
+    and the mean over seeds (``per_seed``: {metric: [seed 0, seed 1, ...]})."""
+    n = max(len(v) for v in per_seed.values())
+    lines = ["| metric | " + " | ".join(f"seed {i}" for i in range(n)) + " | mean |",
+             "|---" * (n + 2) + "|"]
+    for k, vs in per_seed.items():
+        cells = [f"{v:.4g}" for v in vs] + ["—"] * (n - len(vs))
+        lines.append(f"| {k} | " + " | ".join(cells) + f" | {sum(vs) / len(vs):.4g} |")
+    return lines
+
+
 def write_report(run_dir: Path, summary: dict[str, Any], figures: list[str]) -> Path:
     """report.json (everything in `summary`) and report.md (the headline table + figures)."""
     run_dir = Path(run_dir)
@@ -115,12 +127,16 @@ def write_report(run_dir: Path, summary: dict[str, Any], figures: list[str]) -> 
     for name, ms in summary.get("reference_returns", {}).items():  # not a method: a yardstick
         lines.append(f"| *reference: {name}* | {_fmt(ms)} |")
     ex = summary.get("explanation", {})
-    if ex:
+    per_seed = summary.get("explanation_per_seed") or {}
+    if ex or per_seed:
         lines += ["", "## Explanation", ""]
         if summary.get("demo_policy"):
             lines.append(f"- demonstrations: the agent's {summary['demo_policy']} policy")
-        lines += [f"- {k}: {v:.4g}" if isinstance(v, float) else f"- {k}: {v}"
-                  for k, v in ex.items()]
+        if per_seed:  # UTILITY's variants start from each seed's pi_hat: show every seed
+            lines += [""] + explanation_table(per_seed)
+        else:  # reports from before the per-seed numbers: seed 0's
+            lines += ["(seed 0)", ""] + [f"- {k}: {v:.4g}" if isinstance(v, float)
+                                         else f"- {k}: {v}" for k, v in ex.items()]
     for k in ("stage_wall_s", "wall_ratio_vs_sac_continued",
               "steady_wall_ratio_vs_sac_continued", "method_budgets"):
         if summary.get(k):

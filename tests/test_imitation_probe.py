@@ -1,0 +1,31 @@
+"""experiments/imitation_probe.py: a rerun with the same output file goes on where it stopped."""
+
+from __future__ import annotations
+
+import json
+
+from experiment_scripts import load_experiment
+
+from utility_jax import run
+
+TINY_AGENT = ["--task", "point_mass", "--delay", "5", "--episode-length", "10", "--preset",
+              "tiny", "--no-progress", "--agent-only", "--seeds", "1"]
+
+
+def test_rerun_skips_the_variants_its_file_holds_and_adds_the_others(tmp_path, capsys):
+    probe = load_experiment("imitation_probe")
+    d = run.main(TINY_AGENT + ["--out", str(tmp_path), "--name", "a"])
+    out = tmp_path / "imitation.json"
+    args = ["--agent-run", str(d), "--preset", "tiny", "--num-demos", "2", "--out", str(out)]
+    first = probe.main(args + ["--variants", "base"])
+    assert list(first["variants"]) == ["base"]
+    second = probe.main(args + ["--variants", "base", "rs5"])
+    assert "base: already in" in capsys.readouterr().out
+    assert list(second["variants"]) == ["base", "rs5"]
+    assert second["variants"]["base"] == first["variants"]["base"]  # kept, not recomputed
+    assert json.loads(out.read_text())["variants"].keys() == {"base", "rs5"}
+    # A file of another probe (here: other demonstrations) is not taken over.
+    other = json.loads(out.read_text())
+    out.write_text(json.dumps({**other, "num_demos": 3}))
+    third = probe.main(args + ["--variants", "base"])
+    assert list(third["variants"]) == ["base"]
