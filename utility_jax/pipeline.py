@@ -383,7 +383,9 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
             log(f"[utility_jax] {label} (variant {icfg.variant}): {icfg.sac.total_env_steps} env "
                 f"steps from pi_hat" + (f", budget b = {np.round(b, 4).tolist()}"
                                         if icfg.constrained else "")
-                + (f", theta_lr {float(hps.theta_lr[0]):g}" if icfg.shaped else ""))
+                + (f", theta_lr {float(hps.theta_lr[0]):g}" if icfg.shaped else "")
+                + (f", {icfg.critic_warmup_updates} critic warm-up updates"
+                   if icfg.critic_warmup_updates else ""))
             timings[method] = run_chunks(
                 jax.jit(jax.vmap(improver.init)),
                 jax.jit(jax.vmap(improver.chunk), donate_argnums=(0,)),
