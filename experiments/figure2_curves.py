@@ -126,7 +126,7 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
             own = zero_lines[task]["source"].startswith("this run")
             ax.axhline(zero_lines[task]["value"], color="gray", ls=":", lw=1.2,
                        label="zero action" + ("" if own else " (reference_policies)"))
-        ax.set_title(panel_title(setting, task, curves))
+        ax.set_title(titles[task])
         ax.set_xlabel("improvement env steps (x1e4)")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("ground-truth return (mean ± std over seeds)")

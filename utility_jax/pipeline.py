@@ -171,7 +171,7 @@ def per_seed_metrics(metrics: list[dict]) -> dict[str, list[float]]:
     keys = [k for k, v in metrics[0].items()
             if isinstance(v, (int, float)) and not isinstance(v, bool)
             and all(k in m for m in metrics)]
-    return {k: [float(m[k]) for m in metrics] for k in keys}
+    return {k: [m[k] for m in metrics] for k in keys}
 
 
 def _improvement_curve(records: list[dict], start_steps: float) -> dict:
@@ -457,6 +457,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
     for name in ("rewards.png", "misleading.png", "trajectories.png", "irl_curve.png"):
         if (run_dir / "explain" / f"seed{seed}" / name).exists():
             figures.append(f"explain/seed{seed}/{name}")
+    ex_per_seed = per_seed_metrics([e.metrics for e in explanations])
     finals = {a_label: _final(agent_records, seeds)}
     finals.update({label: _final(recs, seeds) for label, recs in records.items()})
     per_seed = {a_label: _per_seed(agent_records, seeds)}
@@ -473,11 +474,9 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
         "budgets": budgets.tolist(),
         "method_budgets": method_budgets,
         "demo_policy": cfg.demo_policy,
-        "explanation": ({k: v for k, v in ex0.metrics.items()
-                         if isinstance(v, (int, float)) and not isinstance(v, bool)}
-                        if ex0 is not None else {}),
+        "explanation": {k: v[0] for k, v in ex_per_seed.items()},  # seed 0's
         # Every seed's numbers: UTILITY's variants start from each seed's own pi_hat.
-        "explanation_per_seed": per_seed_metrics([e.metrics for e in explanations]),
+        "explanation_per_seed": ex_per_seed,
         "stage_wall_s": {k: round(v, 1) for k, v in walls.items()},
         "curves": {label: _improvement_curve(recs, agent_steps if label == method_label(
             "sac", cfg.agent_algo) else 0.0) for label, recs in records.items()},

@@ -103,12 +103,12 @@ def _fmt(mean_std):
 def explanation_table(per_seed: dict[str, list[float]]) -> list[str]:
     """Markdown lines of a table with one row per explanation metric: its value for every seed
     and the mean over seeds (``per_seed``: {metric: [seed 0, seed 1, ...]})."""
-    n = max(len(v) for v in per_seed.values())
+    n = len(next(iter(per_seed.values())))
     lines = ["| metric | " + " | ".join(f"seed {i}" for i in range(n)) + " | mean |",
              "|---" * (n + 2) + "|"]
     for k, vs in per_seed.items():
-        cells = [f"{v:.4g}" for v in vs] + ["—"] * (n - len(vs))
-        lines.append(f"| {k} | " + " | ".join(cells) + f" | {sum(vs) / len(vs):.4g} |")
+        lines.append(f"| {k} | " + " | ".join(f"{v:.4g}" for v in vs)
+                     + f" | {sum(vs) / len(vs):.4g} |")
     return lines
 
 
