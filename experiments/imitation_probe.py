@@ -103,6 +103,10 @@ def main(argv=None) -> dict:
             continue
         cfg = irl_config(base, VARIANTS[name])
         irl = MLIRL(cfg, env)
+        # ML-IRL is one jitted program per variant: say what runs, so a log cut off inside it
+        # (a device call's limit) still tells which variant was under way.
+        print(f"[imitation] {name}: ML-IRL of {irl.num_iterations} iterations, "
+              f"{int(cfg.sac.total_env_steps)} env steps ...", flush=True)
         t = time.perf_counter()
         hp = IRLHParams()
         if VARIANTS[name].get("alpha_learned"):  # the pre-session-5 default, whatever it is now

@@ -194,6 +194,8 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         "theta_lr": cfg.get("theta_lr"),
         # --critic-warmup-updates of the run (None: the default), likewise kept apart.
         "critic_warmup_updates": cfg.get("critic_warmup_updates"),
+        # --improve-init-alpha of the run (None: the default), likewise kept apart.
+        "improve_init_alpha": cfg.get("improve_init_alpha"),
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
         "agent": per_seed[rep["agent_label"]],
         # The zero-action policy on the agent's evaluation episodes (a yardstick, not a method).
@@ -401,7 +403,8 @@ def merge(sources: list[Path], out: Path) -> dict[str, int]:
     the same call twice adds nothing. Returns the number of records added per file name.
 
     Raises SystemExit, naming both files, when a source's task, setting, agent algorithm, delay
-    or episode length differs from those of the file it would go into."""
+    or episode length differs from those of the file it would go into. A file written before
+    one of those header fields existed takes it from its records when they all agree on it."""
     from utility_jax.report.metrics import write_json
 
     out.mkdir(parents=True, exist_ok=True)
@@ -418,6 +421,10 @@ def merge(sources: list[Path], out: Path) -> dict[str, int]:
         with _locked(out):
             data = json.loads(dest.read_text()) if dest.exists() else {
                 **{k: src.get(k) for k in HEADER_KEYS}, "runs": []}
+            for k in HEADER_KEYS:  # a file from before the key existed: its records say it
+                values = {r.get(k) for r in data["runs"]}
+                if k not in data and len(values) == 1 and None not in values:
+                    data[k] = values.pop()
             diff = [k for k in HEADER_KEYS if src.get(k) != data.get(k)]
             if diff:
                 raise SystemExit(f"[paper_tables] {f} and {dest} differ in {', '.join(diff)}: "
@@ -471,11 +478,18 @@ def add_explanations(out: Path, run_roots: list[Path]) -> int:
     return filled
 
 
+LONE_KEYS = ("wall_s", "sac_wall_s", "steady_s", "sac_steady_s", "seeds", "commit", "device")
+"""The fields of a lone run's cell that Table 10 keeps when a later run of the method ran with
+others at once (`collect`'s ``lone``)."""
+
+
 def collect(out: Path) -> dict:
     """{table_key: {task: {label: {"final": [...], "agent": [...], "wall_s": float,
     "continued": [...] | None, "steady_s": float | None, ...}}}} from every results file under
     ``out`` (``sac_wall_s`` and ``sac_steady_s``: the same run's SAC continued, or the PPO / TD3
     agent's algorithm continued; `table_key`: the setting, with ``:ppo`` / ``:td3`` for those).
+    ``lone``: for a cell whose run shared the GPU with other methods, the `LONE_KEYS` of the
+    latest earlier run of the method that did not (None if there is none).
 
     A method is compared with the agent (and SAC continued) of its own run: the records that
     share a ``run`` id (one per method, see `run_cell`), or, for records from before that
@@ -502,14 +516,21 @@ def collect(out: Path) -> dict:
             if pi_hat:
                 cells[PI_HAT] = {"final": pi_hat, "agent": r["agent"], "run": r.get("run")}
             for m, v in r["methods"].items():
-                cells[v["label"]] = {"final": v["final_per_seed"], "agent": r["agent"],
-                                     "continued": cont, "wall_s": v["wall_s"],
-                                     "sac_wall_s": sac_wall, "steady_s": _steady_s(r, m),
-                                     "sac_steady_s": sac_steady,
-                                     # Wall times mean something only for lone runs (Table 10).
-                                     "alone": sac_alone and r.get("concurrent", 1) == 1,
-                                     "commit": r["commit"], "device": r["device"],
-                                     "command": r["command"]}
+                cell = {"final": v["final_per_seed"], "agent": r["agent"],
+                        "continued": cont, "wall_s": v["wall_s"],
+                        "sac_wall_s": sac_wall, "steady_s": _steady_s(r, m),
+                        "sac_steady_s": sac_steady,
+                        # Wall times mean something only for lone runs (Table 10).
+                        "alone": sac_alone and r.get("concurrent", 1) == 1,
+                        "seeds": len(v["final_per_seed"]), "commit": r["commit"],
+                        "device": r["device"], "command": r["command"]}
+                # Table 10 keeps the timing of the latest lone run of the method when a later
+                # one ran with others at once (its wall time is shared, not the method's).
+                prev = cells.get(v["label"], {})
+                cell["lone"] = (None if cell["alone"] else
+                                {k: prev[k] for k in LONE_KEYS} if prev.get("alone") else
+                                prev.get("lone"))
+                cells[v["label"]] = cell
         if PI_HAT in cells and d["runs"] and cells[PI_HAT]["run"] != d["runs"][-1].get("run"):
             del cells[PI_HAT]  # an older run's pi_hat: not the agent in the agent's column
     return table
@@ -681,12 +702,18 @@ def render(out: Path) -> str:
             for c, v in row.items():
                 if not (v.get("wall_s") and v.get("sac_wall_s")):
                     continue
+                note = ""
                 if not v.get("alone", True):
-                    ratios[c] = "— (run with others at once)"
-                    continue
+                    if not v.get("lone"):
+                        ratios[c] = "— (run with others at once)"
+                        continue
+                    # The latest run's methods shared the GPU: an earlier lone run's timing.
+                    v = v["lone"]
+                    note = f" ({v['seeds']} seeds, commit {v['commit']}: an earlier lone run)"
                 ratios[c] = f"{v['wall_s'] / v['sac_wall_s']:.2f}x"
                 if v.get("steady_s") and v.get("sac_steady_s"):
                     ratios[c] += f" (steady {v['steady_s'] / v['sac_steady_s']:.2f}x)"
+                ratios[c] += note
             if ratios:
                 rows.append((f"{setting} {task}", ratios))
     if rows:

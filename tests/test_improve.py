@@ -236,6 +236,24 @@ def _init_only(variant, hp):
     return imp, jax.jit(imp.init)(jax.random.PRNGKey(1), hp, CTX)
 
 
+def test_the_inner_sac_starts_from_init_alpha_and_learns_it_from_there():
+    """hp.sac.init_alpha (--improve-init-alpha): the stage's inner SAC starts at that
+    temperature, not at 1, and the temperature is still learned (it moves in training)."""
+    global CTX
+    CTX = CTX or _ctx()
+    imp = Improver(ImproveConfig(sac=SCFG, eval_critic_hidden=(16, 16)), ENV, _rhat,
+                   _cost_left_half)
+    alphas = {}
+    for a in (1.0, 0.1):
+        hp = ImproveHParams(budget=0.1, dual_lr=1.0, sac=SACHParams(init_alpha=a))
+        st0 = jax.jit(imp.init)(jax.random.PRNGKey(1), hp, CTX)
+        st, _ = jax.jit(imp.train)(jax.random.PRNGKey(1), hp, CTX)
+        alphas[a] = float(jnp.exp(st0.sac.log_alpha)), float(jnp.exp(st.sac.log_alpha))
+    assert alphas[1.0][0] == pytest.approx(1.0) and alphas[0.1][0] == pytest.approx(0.1)
+    assert alphas[0.1][1] != pytest.approx(0.1, rel=1e-3)
+    assert alphas[0.1][1] < alphas[1.0][1]
+
+
 def test_critic_warmup_fits_the_critic_and_leaves_pi_hat_and_the_buffer_alone():
     """critic_warmup_updates > 0: after init the actor is still exactly pi_hat and the buffer
     the same pi_hat steps, while the SAC critic's soft Bellman residual on that buffer fell

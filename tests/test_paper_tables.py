@@ -478,7 +478,7 @@ def test_jobs_runs_the_first_method_alone_then_the_others_at_once_in_lanes(tmp_p
 
 def test_table10_leaves_out_methods_that_ran_at_once(tmp_path):
     """Wall times of methods that shared the device (``concurrent`` > 1) are not Table 10
-    ratios; a lone run's still are."""
+    ratios; a lone run's still are, also after a later run of the same methods at once."""
     pt = load_experiment("paper_tables")
 
     def rec(run, method, concurrent, wall):
@@ -501,6 +501,22 @@ def test_table10_leaves_out_methods_that_ran_at_once(tmp_path):
     hopper = next(ln for ln in md[i:] if ln.startswith("| delayed hopper"))
     assert "run with others at once" in ant and "3.00x" not in ant
     assert "3.00x" in hopper and "run with others" not in hopper
+
+    # A later run of hopper's methods at once: Tables 1-3 show its returns, Table 10 keeps the
+    # earlier lone run's ratio, labelled with its seeds and commit.
+    later = [rec("c", "sac", 9, 50.0), rec("c", "rice", 9, 60.0)]
+    for r in later:
+        r["commit"] = "y"
+        r["methods"][next(iter(r["methods"]))]["final_per_seed"] = [7.0, 9.0]
+    d = json.loads((out / "delayed_hopper.json").read_text())
+    (out / "delayed_hopper.json").write_text(json.dumps({**d, "runs": d["runs"] + later}))
+    md = pt.render(out).splitlines()
+    t1 = next(ln for ln in md if ln.startswith("| hopper"))
+    assert "8.0 ± 1.4" in t1
+    i = next(i for i, ln in enumerate(md) if ln.startswith("### Table 10"))
+    hopper = next(ln for ln in md[i:] if ln.startswith("| delayed hopper"))
+    assert "3.00x (2 seeds, commit x: an earlier lone run)" in hopper
+    assert "1.20x" not in hopper and "run with others" not in hopper
 
 
 def test_merge_appends_a_device_calls_records_once_and_refuses_another_cells(tmp_path):
@@ -543,6 +559,34 @@ def test_merge_appends_a_device_calls_records_once_and_refuses_another_cells(tmp
     with pytest.raises(SystemExit, match="differ in delay"):
         pt.merge([other], out)
     assert len(json.loads((out / "delayed_ant.json").read_text())["runs"]) == 3
+
+
+def test_merge_takes_a_header_field_an_older_file_lacks_from_its_records(tmp_path):
+    """A results file from before ``agent_algo`` was a header field (session 36's delayed ant)
+    takes it from its records: a SAC call merges into it and the header is written; a file whose
+    records are of another algorithm still refuses it."""
+    pt = load_experiment("paper_tables")
+
+    def rec(run, algo):
+        return {"run": run, "agent_algo": algo, "agent": [0.0], "methods": {"sac": {
+            "label": "SAC continued", "final_per_seed": [1.0], "wall_s": 1.0}}}
+
+    def results(runs, **header):
+        return {"task": "ant", "setting": "delayed", "delay": 20, "episode_length": 100,
+                **header, "runs": runs}
+
+    out, call = tmp_path / "results", tmp_path / "call.json"
+    out.mkdir()
+    (out / "delayed_ant.json").write_text(json.dumps(results([rec("a", "sac")])))
+    call.write_text(json.dumps(results([rec("b", "sac")], agent_algo="sac")))
+    call = call.rename(tmp_path / "delayed_ant.json")
+    assert pt.merge([call], out) == {"delayed_ant.json": 1}
+    merged = json.loads((out / "delayed_ant.json").read_text())
+    assert merged["agent_algo"] == "sac" and [r["run"] for r in merged["runs"]] == ["a", "b"]
+
+    (out / "delayed_ant.json").write_text(json.dumps(results([rec("a", "ppo")])))
+    with pytest.raises(SystemExit, match="differ in agent_algo"):
+        pt.merge([call], out)
 
 
 def test_jobs_stops_when_the_first_method_fails_before_the_agent_exists(tmp_path,

@@ -184,6 +184,34 @@ def test_critic_warmup_updates_is_validated_recorded_and_reaches_the_improve_con
     assert icfg.sac.total_env_steps == icfg.sac.learning_starts + 3 * per_chunk
 
 
+def test_improve_init_alpha_is_validated_recorded_and_reaches_the_hyperparameters(tmp_path):
+    """--improve-init-alpha <= 0 is refused before any work; a given value is in config.json,
+    and in the per-seed ImproveHParams, where only the inner SAC's starting temperature changes
+    (test_improve checks that the stage starts from it)."""
+    from utility_jax.improve import ImproveHParams
+    from utility_jax.pipeline import PipelineConfig, improve_hparams
+    from utility_jax.presets import agent_preset, improve_preset
+
+    for bad in ("0", "-0.1"):
+        with pytest.raises(SystemExit, match="--improve-init-alpha must be > 0"):
+            run.main(TINY + ["--out", str(tmp_path), "--name", "neg",
+                             "--improve-init-alpha", bad])
+    assert not (tmp_path / "neg").exists()
+    d = run.main(TINY + ["--out", str(tmp_path), "--name", "a", "--improve-init-alpha", "0.1",
+                         "--stop-after-chunks", "1"])
+    assert json.loads((d / "config.json").read_text())["improve_init_alpha"] == 0.1
+    base = PipelineConfig(agent=agent_preset("sac", "tiny"), explain_preset="tiny",
+                          improve=improve_preset("tiny"))
+    default = improve_hparams(base, 0.0, 2)
+    np.testing.assert_allclose(default.sac.init_alpha, [ImproveHParams().sac.init_alpha] * 2)
+    hp = improve_hparams(dataclasses.replace(base, improve_init_alpha=0.1), 0.0, 2)
+    np.testing.assert_allclose(hp.sac.init_alpha, [0.1] * 2, rtol=1e-6)
+    same = jax.tree_util.tree_map(lambda a, b: bool(np.all(a == b)),
+                                  hp._replace(sac=hp.sac._replace(init_alpha=0.0)),
+                                  default._replace(sac=default.sac._replace(init_alpha=0.0)))
+    assert all(jax.tree_util.tree_leaves(same))
+
+
 @pytest.mark.slow
 def test_theta_lr_zero_freezes_the_shaping_and_resume_keeps_it(tmp_path):
     """--theta-lr 0: r_theta stays r in every chunk of shaping only (with the default step it

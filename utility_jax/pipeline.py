@@ -148,6 +148,9 @@ class PipelineConfig:
     theta_lr: float | None = None
     """Adam step of the outer ascent on theta for the shaped variants (None: ImproveHParams's
     default, 1e-3)."""
+    improve_init_alpha: float | None = None
+    """Starting entropy temperature of the improvement stage's inner SAC, learned from there
+    (None: SACHParams's default, 1.0)."""
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -318,9 +321,12 @@ def _run_baseline(env, cfg: PipelineConfig, ccfg: Any, method: str, ts, out_dir:
 
 def improve_hparams(cfg: PipelineConfig, budgets, seeds: int) -> ImproveHParams:
     """The improvement's hyperparameters, one row per seed: ImproveHParams's defaults, the
-    per-seed cost budgets ``budgets`` ([seeds] or a scalar) and ``cfg.theta_lr`` when set."""
+    per-seed cost budgets ``budgets`` ([seeds] or a scalar), ``cfg.theta_lr`` and
+    ``cfg.improve_init_alpha`` when set."""
     over = {} if cfg.theta_lr is None else {"theta_lr": cfg.theta_lr}
     hp = ImproveHParams()._replace(budget=0.0, **over)
+    if cfg.improve_init_alpha is not None:
+        hp = hp._replace(sac=hp.sac._replace(init_alpha=cfg.improve_init_alpha))
     hps = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32),
                                                             (seeds,)), hp)
     return hps._replace(budget=jnp.broadcast_to(jnp.asarray(budgets, jnp.float32), (seeds,)))
@@ -385,7 +391,9 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
                                         if icfg.constrained else "")
                 + (f", theta_lr {float(hps.theta_lr[0]):g}" if icfg.shaped else "")
                 + (f", {icfg.critic_warmup_updates} critic warm-up updates"
-                   if icfg.critic_warmup_updates else ""))
+                   if icfg.critic_warmup_updates else "")
+                + (f", inner temperature from {float(hps.sac.init_alpha[0]):g}"
+                   if cfg.improve_init_alpha is not None else ""))
             timings[method] = run_chunks(
                 jax.jit(jax.vmap(improver.init)),
                 jax.jit(jax.vmap(improver.chunk), donate_argnums=(0,)),

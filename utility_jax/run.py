@@ -96,6 +96,10 @@ class RunArgs:
     """Critic-only updates (SAC critic, Q_r, Q_c; actor frozen at pi_hat) after the improvement
     stage's pi_hat warm-up collection, before its first actor update (UTILITY and its variants;
     default ImproveConfig.critic_warmup_updates, 0). Kept by --resume."""
+    improve_init_alpha: Optional[float] = None
+    """Entropy temperature the inner SAC of UTILITY and its variants starts from, then learns as
+    usual (default SACHParams.init_alpha, 1.0: pi_hat's own temperature in ML-IRL). Kept by
+    --resume."""
     demo_policy: Literal["deterministic", "stochastic"] = "deterministic"
     """Which policy of the agent is demonstrated to the explanation: deterministic (the one whose
     return is reported as the agent's) or stochastic (its sampled actions, as in training)."""
@@ -130,6 +134,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
         "budget_fraction": args.budget_fraction, "budget_reference": args.budget_reference,
         "demo_policy": args.demo_policy, "agent_only": args.agent_only,
         "theta_lr": args.theta_lr, "critic_warmup_updates": args.critic_warmup_updates,
+        "improve_init_alpha": args.improve_init_alpha,
         "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
         "backend": jax.default_backend(),
@@ -191,7 +196,7 @@ def main(argv: list[str] | None = None) -> Path:
         saved = _check_resume(Path(args.resume), args)
         for field in ("task", "delay", "episode_length", "seeds", "seed", "budget_fraction",
                       "budget_reference", "improve_chunks", "theta_lr",
-                      "critic_warmup_updates"):
+                      "critic_warmup_updates", "improve_init_alpha"):
             if field in saved:
                 setattr(args, field, saved[field])
         # Run directories from before --demo-policy demonstrated the stochastic policy.
@@ -232,6 +237,9 @@ def main(argv: list[str] | None = None) -> Path:
     if args.critic_warmup_updates is not None and args.critic_warmup_updates < 0:
         raise SystemExit("--critic-warmup-updates must be >= 0 "
                          f"(got {args.critic_warmup_updates})")
+    if args.improve_init_alpha is not None and not args.improve_init_alpha > 0:
+        raise SystemExit(f"--improve-init-alpha must be > 0 (got {args.improve_init_alpha}): "
+                         "the temperature is learned in log space")
     cfg.validate()
     if not args.agent_only:
         try:
@@ -335,7 +343,8 @@ def main(argv: list[str] | None = None) -> Path:
                           budget_reference=args.budget_reference,
                           methods=check_methods(args.methods, args.agent_algo),
                           agent_algo=args.agent_algo, method_preset=preset,
-                          demo_policy=args.demo_policy, theta_lr=args.theta_lr)
+                          demo_policy=args.demo_policy, theta_lr=args.theta_lr,
+                          improve_init_alpha=args.improve_init_alpha)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,
                           progress=args.progress, checkpoint_every=args.checkpoint_every,
                           mesh=mesh)
