@@ -189,13 +189,10 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         "run": run_id, "device": rep.get("device"),
         "seeds": len(per_seed[rep["agent_label"]]),
         "preset": cfg["preset"],
-        # --theta-lr of the run (None: the default); such runs go to a results folder of their
-        # own (experiments/device/theta_lr.sh), not to the paper tables.
-        "theta_lr": cfg.get("theta_lr"),
-        # --critic-warmup-updates of the run (None: the default), likewise kept apart.
-        "critic_warmup_updates": cfg.get("critic_warmup_updates"),
-        # --improve-init-alpha of the run (None: the default), likewise kept apart.
-        "improve_init_alpha": cfg.get("improve_init_alpha"),
+        # --theta-lr, --critic-warmup-updates, --improve-init-alpha of the run (None: the
+        # default); such runs go to results folders of their own (experiments/device/
+        # theta_lr.sh, critic_warmup.sh, improve_alpha.sh), not to the paper tables.
+        **{k: cfg.get(k) for k in run.IMPROVE_OPTIONS},
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
         "agent": per_seed[rep["agent_label"]],
         # The zero-action policy on the agent's evaluation episodes (a yardstick, not a method).
@@ -527,9 +524,12 @@ def collect(out: Path) -> dict:
                 # Table 10 keeps the timing of the latest lone run of the method when a later
                 # one ran with others at once (its wall time is shared, not the method's).
                 prev = cells.get(v["label"], {})
-                cell["lone"] = (None if cell["alone"] else
-                                {k: prev[k] for k in LONE_KEYS} if prev.get("alone") else
-                                prev.get("lone"))
+                if cell["alone"]:
+                    cell["lone"] = None
+                elif prev.get("alone"):
+                    cell["lone"] = {k: prev[k] for k in LONE_KEYS}
+                else:
+                    cell["lone"] = prev.get("lone")
                 cells[v["label"]] = cell
         if PI_HAT in cells and d["runs"] and cells[PI_HAT]["run"] != d["runs"][-1].get("run"):
             del cells[PI_HAT]  # an older run's pi_hat: not the agent in the agent's column

@@ -108,6 +108,11 @@ class RunArgs:
     --no-agent-only is given, which goes on to the explanation and improvement stages."""
 
 
+IMPROVE_OPTIONS = ("theta_lr", "critic_warmup_updates", "improve_init_alpha")
+"""The RunArgs fields that change UTILITY's improvement stage from its defaults (None: the
+default): written to config.json, kept by --resume, recorded by experiments/paper_tables.py."""
+
+
 def improve_config(preset: str, args: RunArgs):
     """The improvement stage's ImproveConfig: the preset's, with --improve-chunks and
     --critic-warmup-updates applied where given; validated."""
@@ -133,8 +138,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
         "agent_algo": args.agent_algo, "improve_chunks": args.improve_chunks,
         "budget_fraction": args.budget_fraction, "budget_reference": args.budget_reference,
         "demo_policy": args.demo_policy, "agent_only": args.agent_only,
-        "theta_lr": args.theta_lr, "critic_warmup_updates": args.critic_warmup_updates,
-        "improve_init_alpha": args.improve_init_alpha,
+        **{k: getattr(args, k) for k in IMPROVE_OPTIONS},
         "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
         "backend": jax.default_backend(),
@@ -195,8 +199,7 @@ def main(argv: list[str] | None = None) -> Path:
     if args.resume is not None:
         saved = _check_resume(Path(args.resume), args)
         for field in ("task", "delay", "episode_length", "seeds", "seed", "budget_fraction",
-                      "budget_reference", "improve_chunks", "theta_lr",
-                      "critic_warmup_updates", "improve_init_alpha"):
+                      "budget_reference", "improve_chunks", *IMPROVE_OPTIONS):
             if field in saved:
                 setattr(args, field, saved[field])
         # Run directories from before --demo-policy demonstrated the stochastic policy.
