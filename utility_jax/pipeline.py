@@ -323,8 +323,9 @@ def improve_hparams(cfg: PipelineConfig, budgets, seeds: int) -> ImproveHParams:
     """The improvement's hyperparameters, one row per seed: ImproveHParams's defaults, the
     per-seed cost budgets ``budgets`` ([seeds] or a scalar), ``cfg.theta_lr`` and
     ``cfg.improve_init_alpha`` when set."""
-    over = {} if cfg.theta_lr is None else {"theta_lr": cfg.theta_lr}
-    hp = ImproveHParams()._replace(budget=0.0, **over)
+    hp = ImproveHParams()
+    if cfg.theta_lr is not None:
+        hp = hp._replace(theta_lr=cfg.theta_lr)
     if cfg.improve_init_alpha is not None:
         hp = hp._replace(sac=hp.sac._replace(init_alpha=cfg.improve_init_alpha))
     hps = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32),
