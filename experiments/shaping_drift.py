@@ -1,0 +1,275 @@
+"""Does a shaped variant lose return in proportion to how far its shaping has drifted from r?
+
+Reads the per-chunk metrics of the improvement runs that ``experiments/paper_tables.py`` kept
+(a device call's ``runs.tgz``, or its unpacked folder) and pairs each shaped variant (UTILITY,
+shaping only, shaping without r - r_hat) with *constraint only* of the same cell, seed and
+chunk: both start from the same pi_hat on the same agent, so their difference in ground-truth
+evaluation return, the *gap*, is what the learned shaping r_theta did (for UTILITY, the only
+difference; shaping only and shaping without r - r_hat also drop the constraint). The *drift*
+is the chunk's |mean of r_theta - r| per step over the inner SAC's batches (the metric
+``shaping_minus_r``).
+
+For each task and for all cells together it reports the correlation of gap and drift after the
+mean of each cell and chunk is taken out (so that the stage's own course over chunks, which
+moves both, is not counted), with a 95% bootstrap CI that resamples seeds within each cell (the
+three variants and four chunks of a seed are not independent); and the mean gap of the last
+chunk's runs whose drift is below and above ``--threshold``.
+
+    python experiments/shaping_drift.py results/gpu_h100_s43/runs.tgz \\
+        results/gpu_h200_s44/runs.tgz results/gpu_h200_s45/runs.tgz \\
+        --only delayed_hopper_s5 delayed_walker2d_s5 delayed_halfcheetah_s5 delayed_ant_s5 \\
+        --out results/shaping_drift
+
+writes ``shaping_drift.json``, ``shaping_drift.md`` and ``shaping_drift.png`` (gap against drift,
+one panel per task) under ``--out``. A cell without a constraint-only run, or without any shaped
+variant, is named in the JSON's ``skipped``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tarfile
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+SHAPED = ("utility", "shaping-only", "shaping-no-diff")
+"""The variants whose reward is r_theta (``--methods`` names of paper_tables.py)."""
+
+REFERENCE = "constraint-only"
+"""The variant each shaped one is paired with: the same stage on r, with the constraint."""
+
+SUBDIR = {"utility": "improve"}
+"""Sub-folder of a method's run directory that holds its metrics, where it is not its name."""
+
+
+def read_metrics(path: Path) -> dict[tuple[int, int], dict]:
+    """{(seed, chunk): record} of one ``metrics.jsonl`` (the last record of a key wins, as when a
+    resumed run rewrote a chunk)."""
+    out = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            r = json.loads(line)
+            out[(int(r["seed"]), int(r["chunk"]))] = r
+    return out
+
+
+def find_cells(root: Path) -> dict[str, dict]:
+    """{cell name: {"task": str, "methods": {method: metrics path}}} of the run directories under
+    ``root`` named ``<cell>+<method>`` (paper_tables.py's ``--work`` layout)."""
+    cells: dict[str, dict] = {}
+    for d in sorted(p for p in root.rglob("*+*") if p.is_dir()):
+        cell, method = d.name.rsplit("+", 1)
+        metrics = d / SUBDIR.get(method, method) / "metrics.jsonl"
+        if not metrics.is_file():
+            continue
+        task = json.loads((d / "config.json").read_text())["task"]
+        c = cells.setdefault(cell, {"task": task, "methods": {}})
+        c["methods"][method] = metrics
+    return cells
+
+
+def paired_rows(cell: dict) -> list[dict]:
+    """One row per (shaped variant, seed, chunk) that constraint only also ran: its gap (the
+    variant's evaluation return minus constraint only's), offset (shaping_minus_r, signed) and
+    drift (its absolute value)."""
+    ref = read_metrics(cell["methods"][REFERENCE])
+    rows = []
+    for m in SHAPED:
+        if m not in cell["methods"]:
+            continue
+        for key, r in sorted(read_metrics(cell["methods"][m]).items()):
+            if key in ref:
+                rows.append({"method": m, "seed": key[0], "chunk": key[1],
+                             "gap": float(r["eval_return"]) - float(ref[key]["eval_return"]),
+                             "drift": abs(float(r["shaping_minus_r"])),
+                             "offset": float(r["shaping_minus_r"]),
+                             "return": float(r["eval_return"])})
+    return rows
+
+
+def within_chunk_corr(rows: list[dict]) -> float:
+    """Pearson correlation of gap and drift after subtracting each (cell, chunk) group's means;
+    NaN when either is constant."""
+    g, d = [], []
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r["cell"], r["chunk"]), []).append(r)
+    for v in groups.values():
+        gv = np.array([r["gap"] for r in v])
+        dv = np.array([r["drift"] for r in v])
+        g.extend(gv - gv.mean())
+        d.extend(dv - dv.mean())
+    g, d = np.asarray(g), np.asarray(d)
+    if len(g) < 3 or g.std() == 0 or d.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(g, d)[0, 1])
+
+
+def seed_bootstrap_ci(rows: list[dict], *, n_boot: int = 2000, level: float = 0.95,
+                      seed: int = 0) -> tuple[float, float]:
+    """Percentile CI of :func:`within_chunk_corr` over resamples that draw, in each cell, as many
+    seeds as it has, with replacement, and keep all rows of each drawn seed."""
+    rng = np.random.default_rng(seed)
+    by_seed: dict = {}
+    for r in rows:
+        by_seed.setdefault(r["cell"], {}).setdefault(r["seed"], []).append(r)
+    stats = []
+    for _ in range(n_boot):
+        sample = []
+        for seeds in by_seed.values():
+            keys = list(seeds)
+            for k in rng.choice(len(keys), len(keys)):
+                sample.extend(seeds[keys[k]])
+        c = within_chunk_corr(sample)
+        if np.isfinite(c):
+            stats.append(c)
+    if not stats:
+        return float("nan"), float("nan")
+    lo, hi = np.percentile(stats, [100 * (1 - level) / 2, 100 * (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+def last_chunk_split(rows: list[dict], threshold: float) -> dict:
+    """Mean gap (and count) of the rows of each cell's last chunk with drift below / at or above
+    ``threshold``."""
+    last = {}
+    for r in rows:
+        last[r["cell"]] = max(last.get(r["cell"], -1), r["chunk"])
+    out = {}
+    for name, keep in (("below", lambda x: x < threshold), ("above", lambda x: x >= threshold)):
+        gaps = [r["gap"] for r in rows if r["chunk"] == last[r["cell"]] and keep(r["drift"])]
+        out[name] = {"n": len(gaps), "mean_gap": float(np.mean(gaps)) if gaps else None}
+    return out
+
+
+def summarise(rows: list[dict], threshold: float, n_boot: int) -> dict:
+    """The statistics of one group of rows (a task, or all)."""
+    lo, hi = seed_bootstrap_ci(rows, n_boot=n_boot)
+    return {"rows": len(rows), "cells": sorted({r["cell"] for r in rows}),
+            "seeds": len({(r["cell"], r["seed"]) for r in rows}),
+            "corr_within_chunk": within_chunk_corr(rows), "corr_ci95": [lo, hi],
+            "last_chunk": last_chunk_split(rows, threshold),
+            "mean_drift_last_chunk": float(np.mean(
+                [r["drift"] for r in rows if r["chunk"] == max(x["chunk"] for x in rows)]))}
+
+
+def _fmt(x) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{x:+.1f}"
+
+
+def markdown(result: dict) -> str:
+    """The table of ``shaping_drift.md``."""
+    lines = [f"Gap = shaped variant's evaluation return - constraint only's (same cell, seed, "
+             f"chunk); drift = |mean r_theta - r| per step; threshold {result['threshold']}.", "",
+             "| task | seeds | rows | corr(gap, drift) within chunk [95% CI] | last chunk: "
+             "mean gap, drift < t (n) | drift >= t (n) |",
+             "|---|---|---|---|---|---|"]
+    for name, s in result["groups"].items():
+        lo, hi = s["corr_ci95"]
+        b, a = s["last_chunk"]["below"], s["last_chunk"]["above"]
+        lines.append(f"| {name} | {s['seeds']} | {s['rows']} | {s['corr_within_chunk']:+.2f} "
+                     f"[{lo:+.2f}, {hi:+.2f}] | {_fmt(b['mean_gap'])} ({b['n']}) | "
+                     f"{_fmt(a['mean_gap'])} ({a['n']}) |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    """Gap against drift, one panel per task, a marker per variant, colour by chunk."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({r["task"] for r in rows})
+    top = max(max(r["chunk"] for r in rows), 1)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(3.6 * len(tasks) + 1, 3.4), squeeze=False,
+                             layout="constrained")
+    markers = {"utility": "o", "shaping-only": "s", "shaping-no-diff": "^"}
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for m, mk in markers.items():
+            rs = [r for r in rows if r["task"] == task and r["method"] == m]
+            if rs:
+                sc = ax.scatter([r["drift"] for r in rs], [r["gap"] for r in rs], marker=mk,
+                                c=[r["chunk"] for r in rs], cmap="viridis", vmin=0, vmax=top,
+                                s=22, label=m)
+        ax.axhline(0, color="grey", lw=0.8)
+        ax.set_title(task)
+        ax.set_xlabel("drift |r_theta - r| per step")
+    axes[0][0].set_ylabel("return - constraint only's")
+    axes[0][0].legend(fontsize=7)
+    fig.colorbar(sc, ax=axes[0].tolist(), label="chunk")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def analyse(roots: list[Path], *, only: list[str] | None = None, threshold: float = 1.0,
+            n_boot: int = 2000) -> dict:
+    """The whole analysis of the run folders ``roots`` (``only``: keep these cell names)."""
+    rows, skipped, tasks = [], [], {}
+    for root in roots:
+        for name, cell in find_cells(root).items():
+            if only is not None and name not in only:
+                continue
+            if REFERENCE not in cell["methods"] or not set(SHAPED) & set(cell["methods"]):
+                skipped.append({"cell": name, "methods": sorted(cell["methods"])})
+                continue
+            for r in paired_rows(cell):
+                rows.append({**r, "cell": name, "task": cell["task"]})
+            tasks.setdefault(cell["task"], []).append(name)
+    if not rows:
+        raise SystemExit("shaping_drift: no cell with constraint only and a shaped variant in "
+                         f"{[str(r) for r in roots]} (only={only}); give paper_tables.py run "
+                         "folders or a device call's runs.tgz")
+    groups = {t: summarise([r for r in rows if r["task"] == t], threshold, n_boot)
+              for t in sorted(tasks)}
+    if len(groups) > 1:
+        groups["all"] = summarise(rows, threshold, n_boot)
+        # UTILITY against constraint only differs in the shaping alone
+        for m in SHAPED:
+            rs = [r for r in rows if r["method"] == m]
+            if rs:
+                groups[f"all: {m}"] = summarise(rs, threshold, n_boot)
+    return {"threshold": threshold, "groups": groups, "skipped": skipped, "rows": rows}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """CLI entry point: analyse, then write the JSON, the table and the figure."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", type=Path,
+                   help="runs.tgz files of device calls, or folders of paper_tables.py runs")
+    p.add_argument("--only", nargs="+", default=None, help="cell names to keep (default: all)")
+    p.add_argument("--threshold", type=float, default=1.0,
+                   help="drift (per step) that splits the last chunk's runs")
+    p.add_argument("--n-boot", type=int, default=2000, help="bootstrap resamples")
+    p.add_argument("--out", type=Path, default=Path("results/shaping_drift"))
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        roots = []
+        for i, src in enumerate(args.runs):
+            if not src.exists():
+                raise SystemExit(f"shaping_drift: {src} does not exist")
+            if src.is_file():
+                dest = Path(tmp) / str(i)
+                with tarfile.open(src) as tf:
+                    # only what is read: the run folders also hold links to the shared agent
+                    keep = [m for m in tf.getmembers() if m.isfile()
+                            and Path(m.name).name in ("metrics.jsonl", "config.json")]
+                    tf.extractall(dest, members=keep, filter="data")
+                roots.append(dest)
+            else:
+                roots.append(src)
+        result = analyse(roots, only=args.only, threshold=args.threshold, n_boot=args.n_boot)
+    result["sources"] = [str(s) for s in args.runs]
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "shaping_drift.json").write_text(json.dumps(result, indent=1))
+    (args.out / "shaping_drift.md").write_text(markdown(result))
+    plot(result["rows"], args.out / "shaping_drift.png")
+    print(markdown(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()
