@@ -200,7 +200,7 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.set_xlabel("drift |r_theta - r| per step")
     axes[0][0].set_ylabel("return - constraint only's")
     axes[0][0].legend(fontsize=7)
-    fig.colorbar(sc, ax=axes[0].tolist(), label="chunk")
+    fig.colorbar(sc, ax=axes[0].tolist(), label="chunk", ticks=range(top + 1), shrink=0.9)
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
