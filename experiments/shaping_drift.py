@@ -132,15 +132,25 @@ def seed_bootstrap_ci(rows: list[dict], *, n_boot: int = 2000, level: float = 0.
     return float(lo), float(hi)
 
 
-def last_chunk_split(rows: list[dict], threshold: float) -> dict:
-    """Mean gap (and count) of the rows of each cell's last chunk with drift below / at or above
-    ``threshold``."""
+def _last_chunk_rows(rows: list[dict]) -> list[dict]:
+    """The rows of each cell's last chunk."""
     last = {}
     for r in rows:
         last[r["cell"]] = max(last.get(r["cell"], -1), r["chunk"])
+    return [r for r in rows if r["chunk"] == last[r["cell"]]]
+
+
+def last_chunk_split(rows: list[dict], threshold: float) -> dict:
+    """Mean gap (and count) of the rows of each cell's last chunk with drift below / at or above
+    ``threshold`` ("below", "above"), and with the signed offset r_theta - r at or below
+    -``threshold`` / at or above +``threshold`` ("negative", "positive")."""
+    last = _last_chunk_rows(rows)
     out = {}
-    for name, keep in (("below", lambda x: x < threshold), ("above", lambda x: x >= threshold)):
-        gaps = [r["gap"] for r in rows if r["chunk"] == last[r["cell"]] and keep(r["drift"])]
+    for name, keep in (("below", lambda r: r["drift"] < threshold),
+                       ("above", lambda r: r["drift"] >= threshold),
+                       ("negative", lambda r: r["offset"] <= -threshold),
+                       ("positive", lambda r: r["offset"] >= threshold)):
+        gaps = [r["gap"] for r in last if keep(r)]
         out[name] = {"n": len(gaps), "mean_gap": float(np.mean(gaps)) if gaps else None}
     return out
 
@@ -152,8 +162,7 @@ def summarise(rows: list[dict], threshold: float, n_boot: int) -> dict:
             "seeds": len({(r["cell"], r["seed"]) for r in rows}),
             "corr_within_chunk": within_chunk_corr(rows), "corr_ci95": [lo, hi],
             "last_chunk": last_chunk_split(rows, threshold),
-            "mean_drift_last_chunk": float(np.mean(
-                [r["drift"] for r in rows if r["chunk"] == max(x["chunk"] for x in rows)]))}
+            "mean_drift_last_chunk": float(np.mean([r["drift"] for r in _last_chunk_rows(rows)]))}
 
 
 def _fmt(x) -> str:
@@ -162,17 +171,17 @@ def _fmt(x) -> str:
 
 def markdown(result: dict) -> str:
     """The table of ``shaping_drift.md``."""
-    lines = [f"Gap = shaped variant's evaluation return - constraint only's (same cell, seed, "
-             f"chunk); drift = |mean r_theta - r| per step; threshold {result['threshold']}.", "",
+    lines = ["Gap = shaped variant's evaluation return - constraint only's (same cell, seed,",
+             f"chunk); drift = |mean r_theta - r| per step; t = {result['threshold']}.", "",
              "| task | seeds | rows | corr(gap, drift) within chunk [95% CI] | last chunk: "
-             "mean gap, drift < t (n) | drift >= t (n) |",
-             "|---|---|---|---|---|---|"]
+             "mean gap (n), drift < t | drift >= t | offset <= -t | offset >= +t "
+             "| last chunk's mean drift |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, s in result["groups"].items():
         lo, hi = s["corr_ci95"]
-        b, a = s["last_chunk"]["below"], s["last_chunk"]["above"]
+        split = " | ".join(f"{_fmt(v['mean_gap'])} ({v['n']})" for v in s["last_chunk"].values())
         lines.append(f"| {name} | {s['seeds']} | {s['rows']} | {s['corr_within_chunk']:+.2f} "
-                     f"[{lo:+.2f}, {hi:+.2f}] | {_fmt(b['mean_gap'])} ({b['n']}) | "
-                     f"{_fmt(a['mean_gap'])} ({a['n']}) |")
+                     f"[{lo:+.2f}, {hi:+.2f}] | {split} | {s['mean_drift_last_chunk']:.2f} |")
     return "\n".join(lines) + "\n"
 
 

@@ -51,6 +51,10 @@ def test_gap_is_paired_difference_and_cells_without_reference_are_skipped(tmp_pa
     g = res["groups"]["hopper"]
     assert g["corr_within_chunk"] == pytest.approx(-1.0)
     assert g["last_chunk"]["below"] == {"n": 2, "mean_gap": pytest.approx(-1.5)}
+    # the offsets are -(seed + 1): seeds 2-4 at or below -2.5 (gaps -6, -9, -12), none above
+    assert g["last_chunk"]["negative"] == {"n": 3, "mean_gap": pytest.approx(-9.0)}
+    assert g["last_chunk"]["positive"] == {"n": 0, "mean_gap": None}
+    assert g["mean_drift_last_chunk"] == pytest.approx(3.0)
 
 
 def test_chunk_confound_is_removed_and_a_planted_relation_is_found(tmp_path):
