@@ -7,7 +7,8 @@ chunk: both start from the same pi_hat on the same agent, so their difference in
 evaluation return, the *gap*, is what the learned shaping r_theta did (for UTILITY, the only
 difference; shaping only and shaping without r - r_hat also drop the constraint). The *drift*
 is the chunk's |mean of r_theta - r| per step over the inner SAC's batches (the metric
-``shaping_minus_r``).
+``shaping_minus_r``), or with ``--drift size`` the mean of |r_theta - r| (``shaping_abs_minus_r``,
+recorded by runs of later commits).
 
 For each task and for all cells together it reports the correlation of gap and drift after the
 mean of each cell and chunk is taken out (so that the stage's own course over chunks, which
@@ -71,10 +72,19 @@ def find_cells(root: Path) -> dict[str, dict]:
     return cells
 
 
-def paired_rows(cell: dict) -> list[dict]:
+MEASURES = {"offset": "shaping_minus_r", "size": "shaping_abs_minus_r"}
+"""What ``--drift`` measures: the absolute mean offset |mean(r_theta - r)| (every run), or the
+mean size mean|r_theta - r| (runs from the commit that added the metric on), which also sees a
+shaping that reshapes r without moving its mean."""
+
+LABELS = {"offset": "|mean(r_theta - r)|", "size": "mean|r_theta - r|"}
+"""How the table and the figure name each measure."""
+
+
+def paired_rows(cell: dict, measure: str = "offset") -> list[dict]:
     """One row per (shaped variant, seed, chunk) that constraint only also ran: its gap (the
     variant's evaluation return minus constraint only's), offset (shaping_minus_r, signed) and
-    drift (its absolute value)."""
+    drift (``measure``: the offset's absolute value, or shaping_abs_minus_r)."""
     ref = read_metrics(cell["methods"][REFERENCE])
     rows = []
     for m in SHAPED:
@@ -82,9 +92,15 @@ def paired_rows(cell: dict) -> list[dict]:
             continue
         for key, r in sorted(read_metrics(cell["methods"][m]).items()):
             if key in ref:
+                if measure == "size" and MEASURES["size"] not in r:
+                    raise SystemExit(
+                        f"shaping_drift: {cell['methods'][m]} has no {MEASURES['size']} (a run "
+                        "from before the metric was added); use --drift offset")
+                drift = (abs(float(r["shaping_minus_r"])) if measure == "offset"
+                         else float(r[MEASURES["size"]]))
                 rows.append({"method": m, "seed": key[0], "chunk": key[1],
                              "gap": float(r["eval_return"]) - float(ref[key]["eval_return"]),
-                             "drift": abs(float(r["shaping_minus_r"])),
+                             "drift": drift,
                              "offset": float(r["shaping_minus_r"]),
                              "return": float(r["eval_return"])})
     return rows
@@ -172,7 +188,7 @@ def _fmt(x) -> str:
 def markdown(result: dict) -> str:
     """The table of ``shaping_drift.md``."""
     lines = ["Gap = shaped variant's evaluation return - constraint only's (same cell, seed,",
-             f"chunk); drift = |mean r_theta - r| per step; t = {result['threshold']}.", "",
+             f"chunk); drift = {LABELS[result['drift']]} per step; t = {result['threshold']}.", "",
              "| task | seeds | rows | corr(gap, drift) within chunk [95% CI] | last chunk: "
              "mean gap (n), drift < t | drift >= t | offset <= -t | offset >= +t "
              "| last chunk's mean drift |",
@@ -185,7 +201,7 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(rows: list[dict], path: Path) -> None:
+def plot(rows: list[dict], path: Path, measure: str = "offset") -> None:
     """Gap against drift, one panel per task, a marker per variant, colour by chunk."""
     import matplotlib
 
@@ -206,7 +222,7 @@ def plot(rows: list[dict], path: Path) -> None:
                                 s=22, label=m)
         ax.axhline(0, color="grey", lw=0.8)
         ax.set_title(task)
-        ax.set_xlabel("drift |r_theta - r| per step")
+        ax.set_xlabel(f"drift {LABELS[measure]} per step")
     axes[0][0].set_ylabel("return - constraint only's")
     axes[0][0].legend(fontsize=7)
     fig.colorbar(sc, ax=axes[0].tolist(), label="chunk", ticks=range(top + 1), shrink=0.9)
@@ -215,8 +231,11 @@ def plot(rows: list[dict], path: Path) -> None:
 
 
 def analyse(roots: list[Path], *, only: list[str] | None = None, threshold: float = 1.0,
-            n_boot: int = 2000) -> dict:
-    """The whole analysis of the run folders ``roots`` (``only``: keep these cell names)."""
+            measure: str = "offset", n_boot: int = 2000) -> dict:
+    """The whole analysis of the run folders ``roots`` (``only``: keep these cell names;
+    ``measure``: a key of :data:`MEASURES`)."""
+    if measure not in MEASURES:
+        raise ValueError(f"measure must be one of {sorted(MEASURES)}, not {measure!r}")
     rows, skipped, tasks = [], [], {}
     for root in roots:
         for name, cell in find_cells(root).items():
@@ -225,7 +244,7 @@ def analyse(roots: list[Path], *, only: list[str] | None = None, threshold: floa
             if REFERENCE not in cell["methods"] or not set(SHAPED) & set(cell["methods"]):
                 skipped.append({"cell": name, "methods": sorted(cell["methods"])})
                 continue
-            for r in paired_rows(cell):
+            for r in paired_rows(cell, measure):
                 rows.append({**r, "cell": name, "task": cell["task"]})
             tasks.setdefault(cell["task"], []).append(name)
     if not rows:
@@ -241,7 +260,8 @@ def analyse(roots: list[Path], *, only: list[str] | None = None, threshold: floa
             rs = [r for r in rows if r["method"] == m]
             if rs:
                 groups[f"all: {m}"] = summarise(rs, threshold, n_boot)
-    return {"threshold": threshold, "groups": groups, "skipped": skipped, "rows": rows}
+    return {"threshold": threshold, "drift": measure, "groups": groups, "skipped": skipped,
+            "rows": rows}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -253,6 +273,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--threshold", type=float, default=1.0,
                    help="drift (per step) that splits the last chunk's runs")
     p.add_argument("--n-boot", type=int, default=2000, help="bootstrap resamples")
+    p.add_argument("--drift", choices=sorted(MEASURES), default="offset",
+                   help="offset: |mean(r_theta - r)|; size: mean|r_theta - r| (newer runs)")
     p.add_argument("--out", type=Path, default=Path("results/shaping_drift"))
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
@@ -270,12 +292,13 @@ def main(argv: list[str] | None = None) -> dict:
                 roots.append(dest)
             else:
                 roots.append(src)
-        result = analyse(roots, only=args.only, threshold=args.threshold, n_boot=args.n_boot)
+        result = analyse(roots, only=args.only, threshold=args.threshold, n_boot=args.n_boot,
+                         measure=args.drift)
     result["sources"] = [str(s) for s in args.runs]
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "shaping_drift.json").write_text(json.dumps(result, indent=1))
     (args.out / "shaping_drift.md").write_text(markdown(result))
-    plot(result["rows"], args.out / "shaping_drift.png")
+    plot(result["rows"], args.out / "shaping_drift.png", args.drift)
     print(markdown(result))
     return result
 

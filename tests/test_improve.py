@@ -163,6 +163,7 @@ def test_constraint_only_keeps_r_theta_equal_r_lambda_rises_and_monte_carlo_jc_i
                                                      strict=True))
     r = jnp.linspace(-1, 1, 5)
     np.testing.assert_array_equal(imp.shaped_reward(st.theta, r, r + 3.0), r)
+    assert np.all(np.asarray(m["shaping_abs_minus_r"]) == 0.0)
     # Budget 0 under a cost paid at every step: J_c > b, so lambda keeps rising.
     lam = np.asarray(m["lambda"])
     assert lam[0] > 0 and np.all(np.diff(lam) > 0), lam
@@ -189,6 +190,9 @@ def test_shaping_only_has_no_constraint_and_learns_theta():
                                                          jax.tree_util.tree_leaves(st.theta),
                                                          strict=True)]
     assert any(changed)
+    # the mean size of r_theta - r bounds its mean offset (and is what the offset can hide)
+    size, offset = np.asarray(m["shaping_abs_minus_r"]), np.asarray(m["shaping_minus_r"])
+    assert size[-1] > 0 and np.all(size >= np.abs(offset) - 1e-7)
 
 
 @pytest.mark.slow

@@ -13,9 +13,11 @@ from experiment_scripts import load_experiment
 drift = load_experiment("shaping_drift")
 
 
-def _write_cell(root, cell, task, methods, seeds=5, chunks=4, *, rng=None, gap_fn=None):
+def _write_cell(root, cell, task, methods, seeds=5, chunks=4, *, rng=None, gap_fn=None,
+                size_fn=None):
     """paper_tables.py's layout: <cell>+<method>/<sub>/metrics.jsonl and config.json. The
-    reference returns 100 + chunk; a shaped variant's gap and offset come from gap_fn."""
+    reference returns 100 + chunk; a shaped variant's gap and offset come from gap_fn, and its
+    shaping_abs_minus_r from size_fn(seed, chunk) where given (older runs lack it)."""
     rng = rng or np.random.default_rng(0)
     for m in methods:
         d = root / f"{cell}+{m}"
@@ -30,8 +32,10 @@ def _write_cell(root, cell, task, methods, seeds=5, chunks=4, *, rng=None, gap_f
                 else:
                     off, gap = gap_fn(s, c, rng)
                     ret = 100.0 + c + gap
-                lines.append(json.dumps({"seed": s, "chunk": c, "eval_return": ret,
-                                         "shaping_minus_r": off}))
+                rec = {"seed": s, "chunk": c, "eval_return": ret, "shaping_minus_r": off}
+                if size_fn is not None:
+                    rec["shaping_abs_minus_r"] = 0.0 if m == drift.REFERENCE else size_fn(s, c)
+                lines.append(json.dumps(rec))
         (sub / "metrics.jsonl").write_text("\n".join(lines) + "\n")
 
 
@@ -98,3 +102,23 @@ def test_cli_reads_a_tgz_with_links_and_refuses_a_missing_path(tmp_path):
         drift.main([str(tmp_path / "missing.tgz"), "--out", str(out)])
     with pytest.raises(SystemExit, match="no cell with constraint only"):
         drift.main([str(tgz), "--only", "other", "--out", str(out)])
+
+
+def test_drift_size_reads_the_mean_size_and_refuses_runs_without_it(tmp_path):
+    # offsets near 0 hide a shaping whose size grows with the seed; the size measure sees it
+    new, old = tmp_path / "new", tmp_path / "old"
+    _write_cell(new, "n", "ant", ["constraint-only", "utility"],
+                gap_fn=lambda s, c, r: (0.01 * (-1) ** s, -5.0 * s),
+                size_fn=lambda s, c: 1.0 + s)
+    by_offset = drift.analyse([new], n_boot=20)["groups"]["ant"]
+    by_size = drift.analyse([new], n_boot=20, measure="size")
+    assert by_size["drift"] == "size"
+    assert [r["drift"] for r in by_size["rows"] if r["chunk"] == 0] == [1.0, 2.0, 3.0, 4.0, 5.0]
+    assert by_size["groups"]["ant"]["corr_within_chunk"] == pytest.approx(-1.0)
+    assert np.isnan(by_offset["corr_within_chunk"])  # |offset| is 0.01 on every row
+    _write_cell(old, "o", "ant", ["constraint-only", "utility"],
+                gap_fn=lambda s, c, r: (1.0, 0.0))
+    with pytest.raises(SystemExit, match="no shaping_abs_minus_r.*--drift offset"):
+        drift.main([str(old), "--drift", "size", "--out", str(tmp_path / "out")])
+    with pytest.raises(ValueError, match="measure must be one of"):
+        drift.analyse([new], measure="spread")

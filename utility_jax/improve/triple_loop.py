@@ -543,6 +543,8 @@ class Improver:
             "lambda": lam_hat, "lambda_last": lam_last, "kappa": kappa, "theta_grad_norm": g_norm,
             "jc_hat": jnp.mean(jcs), "jc_mc": st.jc_mc,
             "cost_rate": jnp.mean(batch.cost), "shaping_minus_r": jnp.mean(shaped - batch.r),
+            # the mean offset can stay near 0 while r_theta reshapes r: also its mean size
+            "shaping_abs_minus_r": jnp.mean(jnp.abs(shaped - batch.r)),
             "train_return": jnp.mean(st.env_state.info["last_return"]),
         })
         return st, metrics, g
