@@ -32,6 +32,27 @@ def _first_call_s(chunk, state, args) -> float:
     return time.perf_counter() - t
 
 
+def _write(out: Path, res: dict, u_times: list, s_times: list, m, *, partial: bool) -> None:
+    """Fill ``res`` with the timings so far (medians, ratios, env steps/s; ``partial`` while
+    chunks are still to come) and write it to ``out``."""
+    n, steps = res["seeds"], res["env_steps_per_chunk_per_seed"]
+    res["partial"] = partial
+    res["timed_chunks_done"] = len(u_times)
+    res["utility_chunk_s"], res["sac_continued_chunk_s"] = list(u_times), list(s_times)
+    if u_times:
+        u_med, s_med = float(np.median(u_times)), float(np.median(s_times))
+        res.update({
+            "utility_env_steps_per_s": n * steps / u_med,
+            "sac_continued_env_steps_per_s": n * steps / s_med,
+            "steady_ratio_utility_vs_sac_continued": u_med / s_med,
+            "ratio_per_chunk": [u / s for u, s in zip(u_times, s_times, strict=True)],
+            "utility_eval_return_last": np.asarray(m["eval_return"]).tolist(),
+        })
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(json.dumps(res, indent=1))
+    tmp.replace(out)
+
+
 def main(argv=None) -> dict:
     """Run the measurement; returns the JSON record."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -108,8 +129,13 @@ def main(argv=None) -> dict:
     s_first = _first_call_s(s_chunk, ts, (hp_sac,))
     ist = jax.jit(jax.vmap(imp.init))(keys, hps, ctx)
     ts = jax.jit(jax.vmap(sac.init))(keys, hp_sac)
+    res.update({"utility_first_call_s": u_first, "sac_continued_first_call_s": s_first})
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     u_times, s_times = [], []
-    for _ in range(args.chunks):
+    _write(args.out, res, u_times, s_times, None, partial=True)
+    print(f"first calls (compile): UTILITY {u_first:.1f} s, SAC continued {s_first:.1f} s",
+          flush=True)
+    for i in range(args.chunks):
         t = time.perf_counter()
         ist, m = u_chunk(ist, hps, ctx)
         jax.block_until_ready(m)
@@ -118,16 +144,11 @@ def main(argv=None) -> dict:
         ts, m2 = s_chunk(ts, hp_sac)
         jax.block_until_ready(m2)
         s_times.append(time.perf_counter() - t)
+        print(f"timed chunk {i + 1}/{args.chunks}: UTILITY {u_times[-1]:.3f} s, SAC continued "
+              f"{s_times[-1]:.3f} s", flush=True)
+        # a call cut by its time limit keeps the chunk pairs timed so far
+        _write(args.out, res, u_times, s_times, m, partial=len(u_times) < args.chunks)
     u_med, s_med = float(np.median(u_times)), float(np.median(s_times))
-    res.update({
-        "utility_first_call_s": u_first, "sac_continued_first_call_s": s_first,
-        "utility_chunk_s": u_times, "sac_continued_chunk_s": s_times,
-        "utility_env_steps_per_s": n * u_steps / u_med,
-        "sac_continued_env_steps_per_s": n * s_steps / s_med,
-        "steady_ratio_utility_vs_sac_continued": u_med / s_med,
-        "ratio_per_chunk": [u / s for u, s in zip(u_times, s_times, strict=True)],
-        "utility_eval_return_last": np.asarray(m["eval_return"]).tolist(),
-    })
     print(f"UTILITY vs SAC continued, {args.task} {preset} preset, {n} seeds, {u_steps} env steps "
           f"per chunk per seed, {res['device']} at {res['commit']}:")
     print(f"  {'':<22}{'first call (compile)':>22}{'steady chunk (median)':>24}{'env steps/s':>14}")
@@ -135,8 +156,6 @@ def main(argv=None) -> dict:
     print(f"  {'SAC continued':<22}{s_first:>22.2f}{s_med:>24.3f}"
           f"{res['sac_continued_env_steps_per_s']:>14.0f}")
     print(f"  steady ratio UTILITY / SAC continued: {u_med / s_med:.3f} (bar <= 1.5)")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1))
     print(f"wrote {args.out}")
     return res
 
