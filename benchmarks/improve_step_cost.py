@@ -42,6 +42,7 @@ def _write(out: Path, res: dict, u_times: list, s_times: list, m, *, partial: bo
     if u_times:
         u_med, s_med = float(np.median(u_times)), float(np.median(s_times))
         res.update({
+            "utility_chunk_median_s": u_med, "sac_continued_chunk_median_s": s_med,
             "utility_env_steps_per_s": n * steps / u_med,
             "sac_continued_env_steps_per_s": n * steps / s_med,
             "steady_ratio_utility_vs_sac_continued": u_med / s_med,
@@ -65,6 +66,9 @@ def main(argv=None) -> dict:
                    help="UTILITY iterations per chunk (default: the preset's)")
     p.add_argument("--out", type=Path, default=Path("results/bench/improve_step_cost.json"))
     args = p.parse_args(argv)
+    if args.chunks < 1:
+        p.error(f"--chunks must be at least 1 (the steady cost is a median of timed chunks), "
+                f"got {args.chunks}")
 
     import dataclasses
 
@@ -148,14 +152,15 @@ def main(argv=None) -> dict:
               f"{s_times[-1]:.3f} s", flush=True)
         # a call cut by its time limit keeps the chunk pairs timed so far
         _write(args.out, res, u_times, s_times, m, partial=len(u_times) < args.chunks)
-    u_med, s_med = float(np.median(u_times)), float(np.median(s_times))
+    u_med, s_med = res["utility_chunk_median_s"], res["sac_continued_chunk_median_s"]
     print(f"UTILITY vs SAC continued, {args.task} {preset} preset, {n} seeds, {u_steps} env steps "
           f"per chunk per seed, {res['device']} at {res['commit']}:")
     print(f"  {'':<22}{'first call (compile)':>22}{'steady chunk (median)':>24}{'env steps/s':>14}")
     print(f"  {'UTILITY':<22}{u_first:>22.2f}{u_med:>24.3f}{res['utility_env_steps_per_s']:>14.0f}")
     print(f"  {'SAC continued':<22}{s_first:>22.2f}{s_med:>24.3f}"
           f"{res['sac_continued_env_steps_per_s']:>14.0f}")
-    print(f"  steady ratio UTILITY / SAC continued: {u_med / s_med:.3f} (bar <= 1.5)")
+    print(f"  steady ratio UTILITY / SAC continued: "
+          f"{res['steady_ratio_utility_vs_sac_continued']:.3f} (bar <= 1.5)")
     print(f"wrote {args.out}")
     return res
 

@@ -236,7 +236,7 @@ def analyse(roots: list[Path], *, only: list[str] | None = None, threshold: floa
     ``measure``: a key of :data:`MEASURES`)."""
     if measure not in MEASURES:
         raise ValueError(f"measure must be one of {sorted(MEASURES)}, not {measure!r}")
-    rows, skipped, tasks = [], [], {}
+    rows, skipped, tasks = [], [], set()
     for root in roots:
         for name, cell in find_cells(root).items():
             if only is not None and name not in only:
@@ -246,7 +246,7 @@ def analyse(roots: list[Path], *, only: list[str] | None = None, threshold: floa
                 continue
             for r in paired_rows(cell, measure):
                 rows.append({**r, "cell": name, "task": cell["task"]})
-            tasks.setdefault(cell["task"], []).append(name)
+            tasks.add(cell["task"])
     if not rows:
         raise SystemExit("shaping_drift: no cell with constraint only and a shaped variant in "
                          f"{[str(r) for r in roots]} (only={only}); give paper_tables.py run "

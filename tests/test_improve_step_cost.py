@@ -30,8 +30,15 @@ def test_each_timed_chunk_pair_rewrites_the_record_and_only_the_last_is_complete
         assert rec["timed_chunks_done"] == len(u) and rec["partial"] == (len(u) < 3)
     # medians 3.0 and 2.0: the ratio is of medians (one slow chunk does not move it)
     assert rec["steady_ratio_utility_vs_sac_continued"] == pytest.approx(1.5)
+    assert (rec["utility_chunk_median_s"], rec["sac_continued_chunk_median_s"]) == (3.0, 2.0)
     assert rec["ratio_per_chunk"] == pytest.approx([2.0, 1.5, 4.0])
     assert rec["utility_env_steps_per_s"] == pytest.approx(3 * 1000 / 3.0)
     assert rec["sac_continued_env_steps_per_s"] == pytest.approx(3 * 1000 / 2.0)
     assert rec["utility_eval_return_last"] == [1.0, 2.0, 3.0]
     assert [p.name for p in tmp_path.iterdir()] == ["step_cost.json"]  # no temporary left
+
+
+def test_no_timed_chunk_is_refused_before_any_work(capsys):
+    with pytest.raises(SystemExit):
+        bench.main(["--chunks", "0"])
+    assert "--chunks must be at least 1" in capsys.readouterr().err
