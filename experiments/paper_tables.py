@@ -106,11 +106,57 @@ def agent_column(key: str) -> str:
     return f"{(key.split(':')[1] if ':' in key else 'sac').upper()} agent"
 
 
-def done_methods(path: Path) -> set[str]:
-    """Method names (CLI names) already recorded in ``path``."""
+def done_methods(path: Path, agent_run: str | None = None) -> set[str]:
+    """Method names (CLI names) already recorded in ``path``; with ``agent_run``, only those of
+    runs started from that run's bundle (their ``agent_run``), since the bundle's own records of
+    that run (`merge_bundle_records`) may be there too."""
     if not path.exists():
         return set()
-    return {m for r in json.loads(path.read_text())["runs"] for m in r["methods"]}
+    return {m for r in json.loads(path.read_text())["runs"]
+            if agent_run is None or r.get("agent_run") == agent_run for m in r["methods"]}
+
+
+def bundle_option(extra: list[str]) -> Path | None:
+    """The ``--from-bundle FILE`` among the `utility_jax.run` options ``extra``, or None."""
+    for i, a in enumerate(extra):
+        if a == "--from-bundle" and i + 1 < len(extra):
+            return Path(extra[i + 1])
+        if a.startswith("--from-bundle="):
+            return Path(a.split("=", 1)[1])
+    return None
+
+
+def merge_bundle_records(bundle: Path, out: Path) -> int:
+    """Append to ``out``'s results file of the bundle's cell the records of the bundle's run
+    that it carries (``portable export --records``: e.g. its SAC continued, with which the runs
+    started from the bundle are paired), skipping those already there. Returns how many were
+    added."""
+    from utility_jax.portable import read_bundle
+    from utility_jax.report.metrics import write_json
+
+    meta = read_bundle(bundle)
+    c = meta["config"]
+    setting = next((k for k, v in SETTINGS.items() if v == (c["delay"], c["episode_length"])),
+                   None)
+    if setting is None or not meta["records"]:
+        print(f"[paper_tables] {bundle}: no records of a paper setting to add", flush=True)
+        return 0
+    algo = c.get("agent_algo", "sac")
+    path = results_path(out, setting, c["task"], algo)
+    out.mkdir(parents=True, exist_ok=True)
+    with _locked(out):
+        data = json.loads(path.read_text()) if path.exists() else {
+            "task": c["task"], "setting": setting, "agent_algo": algo, "delay": c["delay"],
+            "episode_length": c["episode_length"], "runs": []}
+        have = {(r.get("run"), tuple(sorted(r["methods"]))) for r in data["runs"]}
+        new = [r for r in meta["records"]
+               if (r.get("run"), tuple(sorted(r["methods"]))) not in have]
+        # Before the runs made from the bundle, so that `collect` shows those (the latest).
+        data["runs"] = new + data["runs"]
+        write_json(path, data)
+    print(f"[paper_tables] {bundle} -> {path}: {len(new)} new of {len(meta['records'])} records "
+          f"of run {meta['paper_run_id']}", flush=True)
+    return len(new)
 
 
 def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path, preset: str,
@@ -140,7 +186,16 @@ def run_cell(task: str, setting: str, methods: list[str], seeds: int, out: Path,
 
     path = results_path(out, setting, task, algo)
     methods = check_methods(methods, algo)
-    todo = [m for m in methods if m not in done_methods(path)]
+    bundle = bundle_option(extra)
+    agent_run = None
+    if bundle is not None:
+        from utility_jax.portable import BundleError, read_bundle
+
+        try:
+            agent_run = read_bundle(bundle)["paper_run_id"] or f"bundle:{bundle.name}"
+        except BundleError as e:
+            raise SystemExit(f"[paper_tables] {e}") from None
+    todo = [m for m in methods if m not in done_methods(path, agent_run)]
     if not todo:
         print(f"[paper_tables] {path.name}: {', '.join(methods)} already recorded")
         return []
@@ -202,6 +257,10 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
                              "final_per_seed": per_seed[rep["method_labels"][method]],
                              "wall_s": rep["stage_wall_s"].get(method),
                              "curve": rep.get("curves", {}).get(rep["method_labels"][method])}},
+        # The run whose agent (and explanations) this one used, when started from its bundle
+        # (`--from-bundle`): `collect` pairs the record with that run's SAC continued.
+        **({"agent_run": fb.get("paper_run_id") or f"bundle:{Path(fb['file']).name}"}
+           if (fb := cfg.get("from_bundle")) else {}),
         "stage_wall_s": rep["stage_wall_s"], "improve_env_steps": rep["improve_env_steps"],
         "baseline_env_steps": rep["baseline_env_steps"], "method_budgets": rep["method_budgets"],
         "explanation": rep.get("explanation", {}), "agent_config": cfg["agent"],
@@ -501,7 +560,8 @@ def collect(out: Path) -> dict:
         cells = table.setdefault(key, {}).setdefault(d["task"], {})
         run_sac = {r["run"]: r for r in d["runs"] if r.get("run") and "sac" in r["methods"]}
         for r in d["runs"]:
-            sac_rec = r if "sac" in r["methods"] else run_sac.get(r.get("run"), {})
+            sac_rec = r if "sac" in r["methods"] else run_sac.get(
+                r.get("agent_run") or r.get("run"), {})
             cont = sac_rec.get("methods", {}).get("sac", {}).get("final_per_seed")
             sac_wall = sac_rec.get("stage_wall_s", {}).get("sac")
             sac_steady = _steady_s(sac_rec, "sac")
@@ -758,15 +818,29 @@ def main(argv: list[str] | None = None) -> None:
                    help="fill the per-seed explanation metrics (pi_hat's return, ...) of records "
                         "from before they were recorded, from these folders of run directories "
                         "(e.g. an unpacked runs.tgz), then render")
-    p.add_argument("extra", nargs="*", help="more `utility_jax.run` options, after --")
+    p.add_argument("--bundle-records", type=Path, default=None, metavar="BUNDLE",
+                   help="add to --out the records that a bundle (`python -m utility_jax.portable "
+                        "export --records`) carries of its run, e.g. its SAC continued, with "
+                        "which the runs from the bundle (`-- --from-bundle BUNDLE`) are "
+                        "compared, then render")
+    p.add_argument("extra", nargs="*", help="more `utility_jax.run` options, after --; with "
+                   "`--from-bundle BUNDLE` the methods start from that bundle's explanations "
+                   "(no agent is trained; the task, setting, seeds and preset must be its run's)")
     a = p.parse_args(argv)
     if a.jobs < 1:
         p.error("--jobs must be >= 1")
+    if a.bundle_records:
+        from utility_jax.portable import BundleError
+
+        try:
+            merge_bundle_records(a.bundle_records, a.out)
+        except BundleError as e:
+            raise SystemExit(f"[paper_tables] {e}") from None
     if a.merge:
         merge(a.merge, a.out)
     if a.add_explanations:
         add_explanations(a.out, a.add_explanations)
-    if a.render or a.merge or a.add_explanations:
+    if a.render or a.merge or a.add_explanations or a.bundle_records:
         md = render(a.out)
         print(md)
         (a.out / "tables.md").write_text(md)

@@ -225,7 +225,8 @@ def continued_config(agent_cfg: Any, improve_cfg: ImproveConfig) -> Any:
 def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: int, seeds: int,
                  progress: bool, log) -> list:
     """The explanation of every seed's agent (loaded when already on disk). The agent is a black
-    box: only its policy's actions (``cfg.demo_policy``) on the demonstrations are used."""
+    box: only its policy's actions (``cfg.demo_policy``) on the demonstrations are used. ``ts``
+    None (a run from a bundle, no agent state): every explanation must be on disk."""
     from utility_jax.agents.algos import actor_params, policy_fn
     from utility_jax.explain import explain_preset, load_explanation, run_explanation_batched
 
@@ -233,8 +234,6 @@ def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: in
         raise ValueError(f"unknown demo policy {cfg.demo_policy!r}; choose one of "
                          f"{', '.join(DEMO_POLICIES)}")
     ecfg = dataclasses.replace(explain_preset(cfg.explain_preset), progress=progress)
-    act = policy_fn(agent, deterministic=cfg.demo_policy == "deterministic")
-    actors = jax.vmap(lambda t: actor_params(agent, t))(ts)
     outs = [run_dir / "explain" / f"seed{seed + i}" for i in range(seeds)]
     explanations: list = [None] * seeds
     for i, out in enumerate(outs):
@@ -244,7 +243,16 @@ def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: in
         except Exception:  # noqa: BLE001 - missing or partial: explain it again below
             pass
     todo = [i for i in range(seeds) if explanations[i] is None]
+    if todo and ts is None:
+        from utility_jax.errors import RunDirError
+
+        raise RunDirError(f"the explanation of seed(s) {[seed + i for i in todo]} under "
+                          f"{run_dir}/explain is missing or unreadable, and this run has no agent "
+                          "state to explain again (it was started from a bundle): start a new "
+                          "run from the bundle")
     if todo:
+        act = policy_fn(agent, deterministic=cfg.demo_policy == "deterministic")
+        actors = jax.vmap(lambda t: actor_params(agent, t))(ts)
         log(f"[utility_jax] explain seed(s) {[seed + i for i in todo]} (vmapped): demonstrations "
             f"({cfg.demo_policy} agent policy), ML-IRL, Monte-Carlo Q, misleading pairs, cost")
         sel = actors if len(todo) == seeds else jax.tree_util.tree_map(
@@ -336,7 +344,8 @@ def improve_hparams(cfg: PipelineConfig, budgets, seeds: int) -> ImproveHParams:
 def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, seeds: int,
                     progress: bool = True, checkpoint_every: int = 1, log=print,
                     mesh=None) -> dict:
-    """Run (or resume) the stages after the agent, given the agent's batched final state `ts`:
+    """Run (or resume) the stages after the agent, given the agent's batched final state `ts`
+    (None for a run from a bundle, whose methods need only the saved explanations):
     the explanation (when a method needs it), then each of ``cfg.methods`` in turn, then the
     report data. With a ``mesh`` the seed axis of every vmapped stage is sharded over its
     devices. Returns {"summary": ..., "figures": [...]} for report.md / report.json.

@@ -70,6 +70,11 @@ class RunArgs:
     """Run directory name (default: <task>-<preset>-<timestamp>)."""
     resume: Optional[Path] = None
     """Continue the interrupted run in this directory from its last finished chunk."""
+    from_bundle: Optional[Path] = None
+    """Start a new run from the bundle of an explained run (``python -m utility_jax.portable
+    export``): its task, seeds, preset, agent records and explanations are the bundle's, the agent
+    and explanation stages are not run, and only methods that start from pi_hat can run (utility,
+    shaping-only, constraint-only, shaping-no-diff). Kept by --resume."""
     checkpoint_every: int = 1
     """Checkpoint every this many chunks (always after the last one)."""
     stop_after_chunks: Optional[int] = None
@@ -162,6 +167,40 @@ def _check_resume(run_dir: Path, args: RunArgs) -> dict:
     return saved
 
 
+BUNDLE_FIELDS = ("task", "delay", "episode_length", "seeds", "seed", "agent_algo", "preset",
+                 "demo_policy")
+"""The RunArgs fields a run from a bundle takes from the bundle's run (they made its agent and
+explanations); the improvement's options (methods, budget, chunks, IMPROVE_OPTIONS) are its own."""
+AGENT_OVERRIDES = ("total_env_steps", "num_envs", "grad_updates_per_step", "steps_per_chunk")
+"""The RunArgs fields that change the agent's budget (not given with --from-bundle)."""
+
+
+def _read_bundle_or_exit(path: Path) -> dict:
+    from utility_jax.portable import BundleError, read_bundle
+
+    try:
+        return read_bundle(path)
+    except BundleError as e:
+        raise SystemExit(str(e)) from None
+
+
+def _adopt_bundle_config(args: RunArgs, saved: dict) -> None:
+    """Set the `BUNDLE_FIELDS` of ``args`` from the bundle's config; SystemExit when one given
+    on the command line differs, or an agent budget option is given."""
+    given = [k for k in AGENT_OVERRIDES if k in args._explicit]
+    if given:
+        raise SystemExit(f"--{given[0].replace('_', '-')} changes the agent, which a run from a "
+                         "bundle does not train: drop it")
+    defaults = {"seed": 0, "agent_algo": "sac", "demo_policy": "stochastic"}
+    for field in BUNDLE_FIELDS:
+        value = saved.get(field, defaults.get(field))
+        if field in args._explicit and getattr(args, field) != value:
+            raise SystemExit(f"the bundle's run has {field}={value!r}, not "
+                             f"{getattr(args, field)!r}: drop --{field.replace('_', '-')} (a run "
+                             "from a bundle keeps the agent and explanations it was made with)")
+        setattr(args, field, value)
+
+
 def _read_evaluation(path: Path) -> dict | None:
     """The agent's evaluation.json of a finished agent stage, or None when it is missing or
     unreadable (e.g. cut mid-write), so that the caller evaluates the agent again."""
@@ -191,12 +230,29 @@ def main(argv: list[str] | None = None) -> Path:
 
     from utility_jax.agents.algos import ALGORITHMS, actor_params, make_agent, run_agent, zero_action_actor
     from utility_jax.envs import make_env
+    from utility_jax.errors import RunDirError
     from utility_jax.pipeline import check_methods
     from utility_jax.presets import agent_preset, resolve_preset
     from utility_jax.report.metrics import write_json
     from utility_jax.report.stats import mean_std
 
-    if args.resume is not None:
+    bundle = None  # (path, bundle.json) of a run started from a bundle (utility_jax.portable)
+    if args.from_bundle is not None:
+        if args.resume is not None:
+            raise SystemExit("--from-bundle starts a new run and --resume continues one: give "
+                             "one of them (a run started from a bundle resumes with --resume)")
+        bundle = (Path(args.from_bundle), _read_bundle_or_exit(Path(args.from_bundle)))
+        _adopt_bundle_config(args, bundle[1]["config"])
+        preset = bundle[1]["config"]["preset"]
+        agent = {k: tuple(v) if isinstance(v, list) else v
+                 for k, v in bundle[1]["config"]["agent"].items()}
+        cfg = ALGORITHMS[args.agent_algo].config(**agent)
+        run_dir = args.out / (args.name or f"{args.task}-{preset}-bundle-"
+                                           f"{time.strftime('%Y%m%d-%H%M%S')}")
+        if (run_dir / "config.json").exists():
+            raise SystemExit(f"{run_dir} already holds a run: continue it with --resume "
+                             f"{run_dir}, or choose another --name / --out")
+    elif args.resume is not None:
         saved = _check_resume(Path(args.resume), args)
         for field in ("task", "delay", "episode_length", "seeds", "seed", "budget_fraction",
                       "budget_reference", "improve_chunks", *IMPROVE_OPTIONS):
@@ -210,6 +266,8 @@ def main(argv: list[str] | None = None) -> Path:
         if "methods" not in args._explicit and "methods" in saved:
             args.methods = tuple(saved["methods"])
         args.agent_algo = saved.get("agent_algo", "sac")
+        if saved.get("from_bundle"):
+            bundle = (Path(saved["from_bundle"]["file"]), saved["from_bundle"])
         preset = saved["preset"]
         agent = {k: tuple(v) if isinstance(v, list) else v for k, v in saved["agent"].items()}
         cfg = ALGORITHMS[args.agent_algo].config(**agent)
@@ -249,6 +307,16 @@ def main(argv: list[str] | None = None) -> Path:
             check_methods(args.methods, args.agent_algo)
         except ValueError as e:
             raise SystemExit(str(e)) from None
+    if bundle is not None:
+        from utility_jax.portable import FROM_PI_HAT
+
+        need_agent = [m for m in args.methods if m not in FROM_PI_HAT]
+        if args.agent_only or need_agent:
+            raise SystemExit(
+                f"a run from a bundle has no agent state (only its records and explanations), so "
+                f"{'--agent-only' if args.agent_only else ', '.join(need_agent)} cannot run in "
+                f"it: choose --methods among {', '.join(FROM_PI_HAT)}, or run the others where "
+                "the agent was trained")
     from utility_jax.sharding import seed_mesh
 
     try:
@@ -269,17 +337,34 @@ def main(argv: list[str] | None = None) -> Path:
     print(f"[utility_jax] agent: {args.agent_algo.upper()} {cfg.total_env_steps} env steps, "
           f"{cfg.num_envs} envs, {sizes}, {cfg.num_chunks} chunks")
     run_dir.mkdir(parents=True, exist_ok=True)
-    if args.resume is None:
+    if args.resume is None and bundle is not None:
+        from utility_jax.portable import BundleError, import_bundle
+
+        record = {**_config_record(args, preset, cfg), "from_bundle": {
+            "file": str(bundle[0]), "source": bundle[1]["source"],
+            "paper_run_id": bundle[1]["paper_run_id"], "created": bundle[1]["created"]}}
+        try:  # the explanations, then config.json, then the agent's records (evaluation last)
+            import_bundle(bundle[0], run_dir, record)
+        except BundleError as e:
+            raise SystemExit(str(e)) from None
+        print(f"[utility_jax] from bundle {bundle[0]} (run {bundle[1]['source']}): the agent's "
+              "records and explanations; no agent state, so the agent and explanation stages "
+              "are not run")
+    elif args.resume is None:
         (run_dir / "config.json").write_text(json.dumps(_config_record(args, preset, cfg),
                                                         indent=1))
 
     # Stage: agent ------------------------------------------------------------------------
     agent = make_agent(args.agent_algo, env, cfg)
     t0 = time.perf_counter()
-    ts, _, timing = run_agent(agent, run_dir / "agent", seed=args.seed, seeds=args.seeds,
-                              checkpoint_every=args.checkpoint_every,
-                              stop_after_chunks=args.stop_after_chunks, progress=args.progress,
-                              desc=f"agent ({args.agent_algo}, {args.task})", mesh=mesh)
+    if bundle is not None:  # the agent's records came with the bundle; its state did not
+        ts, timing = None, None
+    else:
+        ts, _, timing = run_agent(agent, run_dir / "agent", seed=args.seed, seeds=args.seeds,
+                                  checkpoint_every=args.checkpoint_every,
+                                  stop_after_chunks=args.stop_after_chunks,
+                                  progress=args.progress,
+                                  desc=f"agent ({args.agent_algo}, {args.task})", mesh=mesh)
     t_agent = time.perf_counter() - t0
     if args.stop_after_chunks is not None and args.stop_after_chunks < cfg.num_chunks:
         print(f"[utility_jax] stopped after {args.stop_after_chunks} chunks; continue with "
@@ -291,8 +376,16 @@ def main(argv: list[str] | None = None) -> Path:
     # Written once the agent stage finished: a resumed run reuses it (the same agent), so every
     # method's record carries the same yardsticks and the agent's own training timing, and the
     # evaluation (not bit-reproducible on a GPU) is not run again. Unreadable: evaluated again.
-    evaluation = _read_evaluation(ev_path) if args.resume is not None else None
-    if evaluation is not None:
+    evaluation = (_read_evaluation(ev_path) if args.resume is not None or bundle is not None
+                  else None)
+    if evaluation is None and bundle is not None:
+        raise RunDirError(f"{ev_path} is missing or unreadable, and a run from a bundle cannot "
+                          f"evaluate its agent (it has no agent state): start the run again "
+                          f"from {bundle[0]}")
+    if bundle is not None:
+        t_agent = float(evaluation.get("agent_wall_s", 0.0))
+        how = f"the bundle's, agent trained in {t_agent:.0f} s where the bundle was written"
+    elif evaluation is not None:
         how = f"loaded from {ev_path}"
     else:
         keys = jax.random.split(jax.random.PRNGKey(10_000 + args.seed), args.seeds)
@@ -355,6 +448,8 @@ def main(argv: list[str] | None = None) -> Path:
                "preset": preset, "seeds": args.seeds, "device": jax.devices()[0].device_kind,
                **out["summary"]}
     summary["stage_wall_s"]["agent"] = round(t_agent, 1)
+    if bundle is not None:
+        summary["from_bundle"] = json.loads((run_dir / "config.json").read_text())["from_bundle"]
     zr = np.asarray(evaluation["zero_action"]["per_seed_eval_return"])
     summary["reference_returns"] = {"zero action (a = 0)": (
         float(zr.mean()), float(zr.std(ddof=1)) if zr.size > 1 else 0.0)}

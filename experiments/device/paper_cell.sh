@@ -25,3 +25,12 @@ cp "$log" "$OUT/"; cp -r "${PAPER_OUT:-/tmp/paper_out}" "$OUT/paper"
 # come back from a call, so they are not copied one by one.
 (cd /tmp/pw && tar czf "$OUT/runs.tgz" --exclude=checkpoints --exclude=explanation_state \
     --exclude='*.png' --exclude='buffer*' .)
+# The run's bundle (utility_jax.portable: agent records, explanations without Q_omega, and the
+# run's records; about 0.3 MB a seed) when its explanation is done: commit it under
+# results/bundles/, and later calls run UTILITY's variants on the same agent without training
+# or explaining it again (experiments/device/from_bundle.sh). A run from a bundle makes none.
+if [ -z "${NO_BUNDLE:-}" ] && [ -d "/tmp/pw/$name/explain" ] \
+    && ! grep -q '"from_bundle"' "/tmp/pw/$name/config.json" 2> /dev/null; then
+  python -m utility_jax.portable export "/tmp/pw/$name" "$OUT/bundle_$name.tgz" \
+      --records "${PAPER_OUT:-/tmp/paper_out}" || echo "bundle not written (see above)"
+fi

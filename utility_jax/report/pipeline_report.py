@@ -121,6 +121,9 @@ def write_report(run_dir: Path, summary: dict[str, Any], figures: list[str]) -> 
              f"- task {summary['task']}, delay {summary['delay']}, T={summary['episode_length']}, "
              f"preset {summary['preset']}, seeds {summary['seeds']}, device {summary.get('device')}",
              f"- improvement budget: {summary.get('improve_env_steps')} env steps per method",
+             *([f"- agent and explanations from the bundle {fb['file']} (run {fb['source']}; "
+                "the agent's and pi_hat's numbers are that run's)"]
+               if (fb := summary.get("from_bundle")) else []),
              "", "| method | final ground-truth return (mean ± std over seeds) |", "|---|---|"]
     for name, ms in res.items():
         lines.append(f"| {name} | {_fmt(ms)} |")

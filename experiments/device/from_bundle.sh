@@ -1,0 +1,35 @@
+# UTILITY's variants on the agent and explanations of a bundle that an earlier call brought back
+# (paper_cell.sh writes $OUT/bundle_NAME.tgz; commit it under results/bundles/): no agent is
+# trained and nothing is explained, so a probe costs only its methods' stages (compile and 4
+# chunks). The task, setting and seeds are the bundle's; the methods are among utility,
+# shaping-only, constraint-only and shaping-no-diff (run at once, JOBS=3 by default); EXTRA adds
+# `utility_jax.run` options (e.g. "--improve-init-alpha 0.1", "--theta-lr 1e-4"). The records
+# go to /tmp/bundle_out (PAPER_OUT), not to the paper tables: on the dev CPU,
+# `python experiments/paper_tables.py --bundle-records BUNDLE --out results/PROBE` adds the
+# bundle's own run (its SAC continued and the variants at the defaults), and `--merge
+# /work/.device/N/paper --out results/PROBE` this call's records, paired with that SAC continued.
+# Usage: BUNDLE=results/bundles/X.tgz bash experiments/device/from_bundle.sh SECONDS NAME METHOD...
+if [ -z "${BUNDLE:-}" ] || [ "$#" -lt 3 ]; then
+  echo "usage: BUNDLE=results/bundles/X.tgz bash experiments/device/from_bundle.sh SECONDS NAME" \
+       "METHOD [METHOD ...]" >&2
+  exit 2
+fi
+read -r TASK SETTING SEEDS < <(PYTHONPATH=$PWD python3 - "$BUNDLE" <<'PY'
+import sys
+from pathlib import Path
+
+from utility_jax.portable import read_bundle
+
+sys.path.insert(0, "experiments")
+from paper_tables import SETTINGS  # noqa: E402
+
+c = read_bundle(Path(sys.argv[1]))["config"]
+setting = next(k for k, v in SETTINGS.items() if v == (c["delay"], c["episode_length"]))
+print(c["task"], setting, c["seeds"])
+PY
+) || exit 1
+export TASK SETTING SEEDS JOBS=${JOBS:-3} PAPER_OUT=${PAPER_OUT:-/tmp/bundle_out}
+export EXTRA="--from-bundle $BUNDLE ${EXTRA:-}"
+seconds=$1 name=$2
+shift 2
+bash experiments/device/paper_cell.sh from_bundle "$seconds" "$name" "$@"

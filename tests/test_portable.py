@@ -1,0 +1,191 @@
+"""Bundles of an explained run (utility_jax.portable) and runs started from one."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import sys
+import tarfile
+from pathlib import Path
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from utility_jax import portable, run
+from utility_jax.checkpoint import latest_checkpoint
+from utility_jax.envs import make_env
+from utility_jax.errors import RunDirError
+from utility_jax.explain import explain_preset, load_explanation
+from utility_jax.pipeline import method_dir, method_label
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import paper_tables  # noqa: E402
+
+PIPE = ["--task", "point_mass", "--delay", "5", "--episode-length", "10", "--preset", "tiny",
+        "--no-progress"]
+
+
+def _final_state(run_dir: Path, method: str) -> tuple[str, dict]:
+    ckpt = latest_checkpoint(run_dir / method_dir(method) / "checkpoints")
+    raw = ocp.Checkpointer(ocp.StandardCheckpointHandler()).restore((ckpt / "state").absolute())
+    return ckpt.name, {k: np.asarray(v) for k, v in raw.items()}
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory):
+    """A tiny explained run (2 seeds, constraint only), with a paper_run_id, and its bundle."""
+    root = tmp_path_factory.mktemp("portable")
+    src = run.main(PIPE + ["--seeds", "2", "--out", str(root), "--name", "src",
+                           "--methods", "constraint-only"])
+    (src / "paper_run_id").write_text("src-0123abcd")
+    records = root / "records"
+    records.mkdir()
+    (records / "delayed_point_mass.json").write_text(json.dumps({"runs": [
+        {"run": "src-0123abcd", "methods": {"sac": {}}},
+        {"run": "other", "methods": {"sac": {}}}]}))
+    bundle = portable.export_bundle(src, root / "src.tgz", records)
+    return root, src, bundle
+
+
+def test_a_run_from_the_bundle_equals_the_same_method_in_the_source_run(source):
+    root, src, bundle = source
+    meta = portable.read_bundle(bundle)
+    assert meta["paper_run_id"] == "src-0123abcd" and meta["config"]["seeds"] == 2
+    assert [r["run"] for r in meta["records"]] == ["src-0123abcd"]  # only the run's own
+    with tarfile.open(bundle) as tar:  # no agent state, no Q_omega, no checkpoints
+        names = tar.getnames()
+    assert not any("checkpoints" in n or "explanation_state" in n for n in names)
+    assert {"agent/metrics.jsonl", "agent/evaluation.json",
+            "explain/seed1/carried.npz"} <= set(names)
+
+    new = run.main(["--from-bundle", str(bundle), "--out", str(root), "--name", "fb",
+                    "--methods", "constraint-only", "--no-progress"])
+    assert not (new / "agent" / "checkpoints").exists()  # no agent was trained
+    cfg = json.loads((new / "config.json").read_text())
+    assert cfg["task"] == "point_mass" and cfg["seeds"] == 2 and cfg["preset"] == "tiny"
+    assert cfg["from_bundle"]["paper_run_id"] == "src-0123abcd"
+    # Each seed's explanation is the source's on every array the bundle carries; Q_omega is NaN.
+    env = make_env("point_mass", delay=5, episode_length=10)
+    for seed in (0, 1):
+        a = load_explanation(src / "explain" / f"seed{seed}", env, explain_preset("tiny"))
+        b = load_explanation(new / "explain" / f"seed{seed}", env, explain_preset("tiny"))
+        for x, y in zip(jax.tree_util.tree_leaves(portable._carried(a)),
+                        jax.tree_util.tree_leaves(portable._carried(b)), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        assert all(np.isnan(np.asarray(q)).all() for q in jax.tree_util.tree_leaves(b.q_params))
+        assert a.metrics == b.metrics
+    # The method's stage ends in the same state, bit for bit, and reports the same returns.
+    name_a, st_a = _final_state(src, "constraint-only")
+    name_b, st_b = _final_state(new, "constraint-only")
+    assert name_a == name_b and st_a.keys() == st_b.keys()
+    assert all(np.array_equal(st_a[k], st_b[k]) for k in st_a)
+    rep_a = json.loads((src / "report.json").read_text())
+    rep_b = json.loads((new / "report.json").read_text())
+    for label in ("SAC agent", "constraint only"):
+        assert rep_a["final_returns_per_seed"][label] == rep_b["final_returns_per_seed"][label]
+    assert rep_a["method_budgets"] == rep_b["method_budgets"]
+    assert rep_b["from_bundle"]["source"] == "src"
+    assert "from the bundle" in (new / "report.md").read_text()
+    # Resumed (as paper_tables' lanes are), it trains no agent either and keeps its results.
+    run.main(["--resume", str(new), "--methods", "constraint-only", "--no-progress"])
+    assert not (new / "agent" / "checkpoints").exists()
+    rep_c = json.loads((new / "report.json").read_text())
+    assert rep_c["final_returns_per_seed"] == rep_b["final_returns_per_seed"]
+
+
+def test_a_run_from_a_bundle_refuses_what_needs_the_agent_or_another_run(source, tmp_path):
+    root, _, bundle = source
+    base = ["--from-bundle", str(bundle), "--out", str(tmp_path), "--no-progress"]
+    with pytest.raises(SystemExit, match=r"sac, rice cannot run"):
+        run.main(base + ["--methods", "utility", "sac", "rice"])
+    with pytest.raises(SystemExit, match="rice-constraint cannot run"):
+        run.main(base + ["--methods", "rice-constraint"])
+    with pytest.raises(SystemExit, match="--agent-only cannot run"):
+        run.main(base + ["--agent-only"])
+    with pytest.raises(SystemExit, match=r"task='point_mass', not 'hopper'"):
+        run.main(base + ["--task", "hopper", "--methods", "utility"])
+    with pytest.raises(SystemExit, match="seeds=2, not 3"):
+        run.main(base + ["--seeds", "3", "--methods", "utility"])
+    with pytest.raises(SystemExit, match="--total-env-steps changes the agent"):
+        run.main(base + ["--total-env-steps", "999", "--methods", "utility"])
+    with pytest.raises(SystemExit, match="give one of them"):
+        run.main(base + ["--resume", str(root / "src")])
+    with pytest.raises(SystemExit, match="no bundle at"):
+        run.main(["--from-bundle", str(tmp_path / "none.tgz"), "--out", str(tmp_path)])
+    cut = tmp_path / "cut.tgz"  # a transfer cut short
+    cut.write_bytes(bundle.read_bytes()[: bundle.stat().st_size // 2])
+    with pytest.raises(SystemExit, match="not a readable bundle|could not be unpacked"):
+        run.main(["--from-bundle", str(cut), "--out", str(tmp_path), "--methods", "utility"])
+    other = tmp_path / "other.tgz"
+    with tarfile.open(other, "w:gz") as tar:
+        data = json.dumps({"format": portable.FORMAT, "version": 99}).encode()
+        info = tarfile.TarInfo("bundle.json")
+        info.size = len(data)
+        tar.addfile(info, io.BytesIO(data))
+    with pytest.raises(SystemExit, match="layout 99"):
+        run.main(["--from-bundle", str(other), "--out", str(tmp_path)])
+    assert not any(tmp_path.glob("*/config.json"))  # no run was started by any of them
+
+
+def test_export_refuses_a_run_without_its_explanation_or_agent(source, tmp_path):
+    _, src, _ = source
+    with pytest.raises(RunDirError, match="not a run directory"):
+        portable.export_bundle(tmp_path, tmp_path / "b.tgz")
+    part = tmp_path / "part"
+    shutil.copytree(src, part, symlinks=True)
+    shutil.rmtree(part / "explain" / "seed1" / "explanation_state")
+    with pytest.raises(RunDirError, match="seed 1 .* has no saved explanation"):
+        portable.export_bundle(part, tmp_path / "b.tgz")
+    assert not (tmp_path / "b.tgz").exists() and not (tmp_path / "b.tgz.tmp").exists()
+    (part / "agent" / "evaluation.json").unlink()
+    with pytest.raises(RunDirError, match="agent stage has not finished"):
+        portable.export_bundle(part, tmp_path / "b.tgz")
+    with pytest.raises(SystemExit, match="no bundle at"):
+        portable.main(["show", str(tmp_path / "b.tgz")])
+
+
+def _bundle_with_records(path: Path, records: list[dict]) -> Path:
+    """A bundle holding only its bundle.json (what read_bundle and the records need)."""
+    meta = {"format": portable.FORMAT, "version": portable.VERSION, "source": "cell",
+            "paper_run_id": "cell-1", "created": "now", "explanation_metrics": {},
+            "records": records, "config": {"task": "hopper", "delay": 20,
+                                           "episode_length": 100, "seeds": 2, "preset": "gpu"}}
+    with tarfile.open(path, "w:gz") as tar:
+        data = json.dumps(meta).encode()
+        info = tarfile.TarInfo("bundle.json")
+        info.size = len(data)
+        tar.addfile(info, io.BytesIO(data))
+    return path
+
+
+def _record(run_id: str, method: str, finals: list[float], **kw) -> dict:
+    return {"run": run_id, "commit": "c", "device": "d", "command": "x", "seeds": 2,
+            "agent": [10.0, 20.0], "stage_wall_s": {}, "concurrent": 1,
+            "methods": {method: {"label": method_label(method),
+                                 "final_per_seed": finals, "wall_s": 1.0}}, **kw}
+
+
+def test_runs_from_a_bundle_are_paired_with_the_bundles_sac_continued(tmp_path):
+    bundle = _bundle_with_records(tmp_path / "b.tgz", [
+        _record("cell-1", "sac", [11.0, 22.0]), _record("cell-1", "utility", [5.0, 6.0])])
+    out = tmp_path / "probe"
+    assert paper_tables.merge_bundle_records(bundle, out) == 2
+    assert paper_tables.merge_bundle_records(bundle, out) == 0  # once only
+    path = out / "delayed_hopper.json"
+    # The bundle's own run's methods do not count as done for runs from the bundle.
+    assert paper_tables.done_methods(path) == {"sac", "utility"}
+    assert paper_tables.done_methods(path, "cell-1") == set()
+    data = json.loads(path.read_text())
+    data["runs"].append(_record("probe-9", "utility", [15.0, 26.0], agent_run="cell-1"))
+    path.write_text(json.dumps(data))
+    assert paper_tables.done_methods(path, "cell-1") == {"utility"}
+    cell = paper_tables.collect(out)["delayed"]["hopper"]["UTILITY"]
+    assert cell["final"] == [15.0, 26.0]  # the run from the bundle, the latest
+    assert cell["continued"] == [11.0, 22.0]  # paired with the bundle's SAC continued
+    assert paper_tables.bundle_option(["--theta-lr", "1", "--from-bundle", "b.tgz"]) == Path(
+        "b.tgz")
+    assert paper_tables.bundle_option(["--from-bundle=c.tgz"]) == Path("c.tgz")
+    assert paper_tables.bundle_option(["--theta-lr", "1"]) is None
