@@ -126,6 +126,28 @@ def bundle_option(extra: list[str]) -> Path | None:
     return None
 
 
+def setting_of(config: dict) -> str | None:
+    """The paper setting (a key of `SETTINGS`) of a run's config, or None for another one."""
+    return next((k for k, v in SETTINGS.items()
+                 if v == (config["delay"], config["episode_length"])), None)
+
+
+def bundle_cell(bundle: Path) -> tuple[str, str, int]:
+    """(task, setting, seeds) of the cell whose run made ``bundle``, for
+    experiments/device/from_bundle.sh. Raises BundleError when the bundle is unreadable or its
+    run is of no paper setting (its records would fit no table)."""
+    from utility_jax.portable import BundleError, read_bundle
+
+    c = read_bundle(bundle)["config"]
+    setting = setting_of(c)
+    if setting is None:
+        raise BundleError(f"{bundle} holds a run of delay {c['delay']} and episode length "
+                          f"{c['episode_length']}, which is none of the paper settings "
+                          f"({', '.join(SETTINGS)}): run it with `python -m utility_jax.run "
+                          "--from-bundle` instead")
+    return c["task"], setting, int(c["seeds"])
+
+
 def merge_bundle_records(bundle: Path, out: Path) -> int:
     """Append to ``out``'s results file of the bundle's cell the records of the bundle's run
     that it carries (``portable export --records``: e.g. its SAC continued, with which the runs
@@ -136,8 +158,7 @@ def merge_bundle_records(bundle: Path, out: Path) -> int:
 
     meta = read_bundle(bundle)
     c = meta["config"]
-    setting = next((k for k, v in SETTINGS.items() if v == (c["delay"], c["episode_length"])),
-                   None)
+    setting = setting_of(c)
     if setting is None or not meta["records"]:
         print(f"[paper_tables] {bundle}: no records of a paper setting to add", flush=True)
         return 0

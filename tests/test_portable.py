@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import shutil
+import subprocess
 import sys
 import tarfile
 from pathlib import Path
@@ -147,11 +149,11 @@ def test_export_refuses_a_run_without_its_explanation_or_agent(source, tmp_path)
         portable.main(["show", str(tmp_path / "b.tgz")])
 
 
-def _bundle_with_records(path: Path, records: list[dict]) -> Path:
+def _bundle_with_records(path: Path, records: list[dict], delay: int = 20) -> Path:
     """A bundle holding only its bundle.json (what read_bundle and the records need)."""
     meta = {"format": portable.FORMAT, "version": portable.VERSION, "source": "cell",
             "paper_run_id": "cell-1", "created": "now", "explanation_metrics": {},
-            "records": records, "config": {"task": "hopper", "delay": 20,
+            "records": records, "config": {"task": "hopper", "delay": delay,
                                            "episode_length": 100, "seeds": 2, "preset": "gpu"}}
     with tarfile.open(path, "w:gz") as tar:
         data = json.dumps(meta).encode()
@@ -189,3 +191,33 @@ def test_runs_from_a_bundle_are_paired_with_the_bundles_sac_continued(tmp_path):
         "b.tgz")
     assert paper_tables.bundle_option(["--from-bundle=c.tgz"]) == Path("c.tgz")
     assert paper_tables.bundle_option(["--theta-lr", "1"]) is None
+
+
+def _from_bundle_sh(bundle: Path | None, *args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    env.pop("BUNDLE", None)
+    if bundle is not None:
+        env["BUNDLE"] = str(bundle)
+    return subprocess.run(["bash", "experiments/device/from_bundle.sh", *args], env=env,
+                          cwd=Path(__file__).resolve().parents[1], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_from_bundle_sh_reads_the_cell_of_its_bundle_or_stops_before_running(tmp_path):
+    good = _bundle_with_records(tmp_path / "good.tgz", [])
+    assert paper_tables.bundle_cell(good) == ("hopper", "delayed", 2)
+    other = _bundle_with_records(tmp_path / "other.tgz", [], delay=5)
+    with pytest.raises(portable.BundleError, match="none of the paper settings"):
+        paper_tables.bundle_cell(other)
+    got = _from_bundle_sh(None, "100", "probe", "utility")
+    assert got.returncode == 2 and "usage: BUNDLE=" in got.stderr
+    got = _from_bundle_sh(good, "100")  # no method
+    assert got.returncode == 2 and "usage: BUNDLE=" in got.stderr
+    cut = tmp_path / "cut.tgz"
+    cut.write_bytes(good.read_bytes()[:20])
+    for bad, why in ((other, "none of the paper settings"), (cut, "not a readable bundle"),
+                     (tmp_path / "none.tgz", "no bundle at")):
+        got = _from_bundle_sh(bad, "100", "probe", "utility")
+        assert got.returncode == 1, got.stderr
+        assert "from_bundle.sh: " in got.stderr and why in got.stderr
+        assert "exit:" not in got.stdout  # paper_cell.sh was not reached

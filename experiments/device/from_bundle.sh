@@ -14,20 +14,19 @@ if [ -z "${BUNDLE:-}" ] || [ "$#" -lt 3 ]; then
        "METHOD [METHOD ...]" >&2
   exit 2
 fi
-read -r TASK SETTING SEEDS < <(PYTHONPATH=$PWD python3 - "$BUNDLE" <<'PY'
+read -r TASK SETTING SEEDS < <(PYTHONPATH=$PWD:experiments python3 - "$BUNDLE" <<'PY'
 import sys
 from pathlib import Path
 
-from utility_jax.portable import read_bundle
+from paper_tables import bundle_cell
+from utility_jax.portable import BundleError
 
-sys.path.insert(0, "experiments")
-from paper_tables import SETTINGS  # noqa: E402
-
-c = read_bundle(Path(sys.argv[1]))["config"]
-setting = next(k for k, v in SETTINGS.items() if v == (c["delay"], c["episode_length"]))
-print(c["task"], setting, c["seeds"])
+try:
+    print(*bundle_cell(Path(sys.argv[1])))
+except BundleError as e:
+    raise SystemExit(f"from_bundle.sh: {e}") from None
 PY
-) || exit 1
+) && [ -n "$SEEDS" ] || exit 1
 export TASK SETTING SEEDS JOBS=${JOBS:-3} PAPER_OUT=${PAPER_OUT:-/tmp/bundle_out}
 export EXTRA="--from-bundle $BUNDLE ${EXTRA:-}"
 seconds=$1 name=$2
