@@ -1,0 +1,224 @@
+"""Is pi_hat as good as SAC gets with ML-IRL's budget? pi_hat against the agent's own curve.
+
+ML-IRL's policy step is an inner SAC that runs on through its iterations (gpu preset: 64 envs,
+4 updates per vector step, 6,400 warm-up steps, then 3,200 env steps per iteration for 40
+iterations: 134,400 env steps and 8,000 updates in all). The agent's SAC (256 envs, 8 updates per
+vector step) was evaluated after every chunk on the same task, so its curve says what SAC reaches
+with the ground-truth reward after as many env steps, or as many gradient updates, as ML-IRL's
+inner SAC had with its learned reward. Where pi_hat ends near that point of the curve and far
+below the agent's final return, the imitation is limited by its RL budget, not by r_hat.
+
+Reads the run folders that ``experiments/paper_tables.py`` kept (a device call's ``runs.tgz``,
+or its unpacked folder): per run (folders without ``+``, which are the cell's own), its
+config.json, agent/metrics.jsonl and each seed's explain/seed<i>/explanation.json and
+irl_metrics.jsonl.
+
+    python experiments/imitation_budget.py results/gpu_h100_s43/runs.tgz \\
+        results/gpu_h200_s44/runs.tgz results/gpu_h200_s45/runs.tgz \\
+        --records results/paper results/theta_lr results/critic_warmup \\
+        --out results/imitation_budget
+
+writes ``imitation_budget.json`` and ``imitation_budget.md`` under ``--out``. A run without the
+agent's curve or the explanations is named in the JSON's ``skipped``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tarfile
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+READ = ("config.json", "metrics.jsonl", "explanation.json", "irl_metrics.jsonl", "paper_run_id")
+"""The files read from an archive (the run folders also hold links and checkpoints)."""
+
+
+def agent_updates(env_steps: float, num_envs: int, updates_per_step: int,
+                  learning_starts: int) -> float:
+    """Gradient updates that a SAC of this config has made after ``env_steps`` env steps (every
+    vector step after the warm-up is followed by ``updates_per_step`` updates)."""
+    return max(env_steps - learning_starts, 0.0) / num_envs * updates_per_step
+
+
+def env_steps_for_updates(updates: float, num_envs: int, updates_per_step: int,
+                          learning_starts: int) -> float:
+    """The inverse of `agent_updates`: env steps after which a SAC has made ``updates``."""
+    return learning_starts + updates * num_envs / updates_per_step
+
+
+def _jsonl(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def agent_curves(path: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """seed -> (env steps, evaluation return) of the agent's chunks (agent/metrics.jsonl)."""
+    per: dict[int, list[tuple[float, float]]] = {}
+    for r in _jsonl(path):
+        if "eval_return" in r:
+            per.setdefault(int(r["seed"]), []).append((float(r["env_steps"]),
+                                                       float(r["eval_return"])))
+    return {s: tuple(np.array(v).T[i] for i in range(2))
+            for s, v in ((s, sorted(v)) for s, v in per.items())}
+
+
+def run_records(records_dirs: list[Path], run_id: str | None) -> dict[str, dict]:
+    """method -> the paper_tables record of run ``run_id`` (its latest) in ``records_dirs``."""
+    out: dict[str, dict] = {}
+    if run_id is None:
+        return out
+    for f in sorted(f for d in records_dirs for f in Path(d).glob("*.json")):
+        d = json.loads(f.read_text())
+        for r in d.get("runs", []) if isinstance(d, dict) else []:
+            if r.get("run") == run_id:
+                out.update({m: r for m in r["methods"]})
+    return out
+
+
+def run_row(run_dir: Path, records_dirs: list[Path] = ()) -> dict:
+    """One run's numbers: per seed, pi_hat's deterministic return (explanation stage), the
+    inner SAC's last stochastic return and its slope over the last 10 ML-IRL iterations, and
+    the agent's evaluation return interpolated at ML-IRL's env steps and at its updates, and at
+    the end. With the run's paper_tables records in ``records_dirs``: also the agent's curve at
+    ML-IRL's env steps plus the improvement stage's, and the final returns of constraint only
+    (from pi_hat, reward r) and SAC continued (from the agent). Raises FileNotFoundError when a
+    part is missing."""
+    cfg = json.loads((run_dir / "config.json").read_text())
+    id_file = run_dir / "paper_run_id"
+    run_id = id_file.read_text().strip() if id_file.is_file() else None
+    recs = run_records(list(records_dirs), run_id)
+    a = cfg["agent"]
+    curves = agent_curves(run_dir / "agent" / "metrics.jsonl")
+    seeds = []
+    for seed in sorted(curves):
+        d = run_dir / "explain" / f"seed{seed}"
+        ex = json.loads((d / "explanation.json").read_text())
+        irl = _jsonl(d / "irl_metrics.jsonl")
+        s = ex["config"]["explain"]["irl"]["sac"]
+        irl_steps = float(ex["metrics"]["irl_env_steps"])
+        irl_updates = agent_updates(irl_steps, s["num_envs"], s["grad_updates_per_step"],
+                                    s["learning_starts"])
+        at_updates = env_steps_for_updates(irl_updates, a["num_envs"],
+                                           a["grad_updates_per_step"], a["learning_starts"])
+        steps, ret = curves[seed]
+        stoch = np.array([r["pi_hat_return_stochastic"] for r in irl])
+        tail = stoch[-10:]
+        seeds.append({
+            "seed": seed, "pi_hat": float(ex["metrics"]["pi_hat_return"]),
+            "irl_stochastic_final": float(stoch[-1]),
+            "irl_tail_slope": float(np.polyfit(np.arange(tail.size), tail, 1)[0])
+            if tail.size > 1 else 0.0,
+            "irl_iterations": len(irl), "irl_env_steps": irl_steps, "irl_updates": irl_updates,
+            "agent_env_steps_same_updates": at_updates,
+            "agent_at_irl_env_steps": float(np.interp(irl_steps, steps, ret)),
+            "agent_at_irl_updates": float(np.interp(at_updates, steps, ret)),
+            "agent_final": float(ret[-1]), "agent_first_eval_steps": float(steps[0])})
+        for m, key in (("constraint-only", "constraint_only_final"),
+                       ("sac", "sac_continued_final")):
+            if m in recs:
+                finals = recs[m]["methods"][m]["final_per_seed"]
+                seeds[-1][key] = float(finals[seed - int(cfg.get("seed", 0))])
+                improve = float(recs[m]["improve_env_steps"])
+                seeds[-1]["agent_at_irl_plus_improve_env_steps"] = float(
+                    np.interp(irl_steps + improve, steps, ret))
+                seeds[-1]["irl_plus_improve_env_steps"] = irl_steps + improve
+    return {"run": run_dir.name, "task": cfg["task"], "delay": cfg["delay"],
+            "episode_length": cfg["episode_length"], "seeds": seeds}
+
+
+def _mean_std(xs: list[float]) -> tuple[float, float]:
+    x = np.asarray(xs, dtype=float)
+    return float(x.mean()), float(x.std(ddof=1)) if x.size > 1 else 0.0
+
+
+def summarise(row: dict) -> dict:
+    """Seed mean and sample std of each per-seed number of `run_row`."""
+    keys = [k for k in row["seeds"][0] if k != "seed"]
+    return {k: _mean_std([s[k] for s in row["seeds"]]) for k in keys}
+
+
+def render(rows: list[dict]) -> str:
+    """Markdown tables: the imitation against the agent's curve at ML-IRL's budget, and (for runs
+    with records) the end of the improvement stage against the curve at the summed budget."""
+    def f(m, k):
+        return f"{m[k][0]:.1f} ± {m[k][1]:.1f}" if k in m else "—"
+
+    lines = ["| run | seeds | agent final | agent at ML-IRL's env steps | agent at ML-IRL's "
+             "updates (its env steps) | pi_hat | ML-IRL's last stochastic return (slope per "
+             "iteration, last 10) |", "|---" * 7 + "|"]
+    for r in rows:
+        m = r["summary"]
+        lines.append(
+            f"| {r['run']} | {len(r['seeds'])} | {f(m, 'agent_final')} | "
+            f"{f(m, 'agent_at_irl_env_steps')} ({m['irl_env_steps'][0]:,.0f}) | "
+            f"{f(m, 'agent_at_irl_updates')} ({m['agent_env_steps_same_updates'][0]:,.0f}) | "
+            f"{f(m, 'pi_hat')} | {f(m, 'irl_stochastic_final')} "
+            f"({m['irl_tail_slope'][0]:+.2f}) |")
+    with_recs = [r for r in rows if "agent_at_irl_plus_improve_env_steps" in r["summary"]]
+    if with_recs:
+        lines += ["", "| run | agent at ML-IRL + improvement env steps | constraint only final "
+                  "| SAC continued final | agent final |", "|---" * 5 + "|"]
+        for r in with_recs:
+            m = r["summary"]
+            lines.append(
+                f"| {r['run']} | {f(m, 'agent_at_irl_plus_improve_env_steps')} "
+                f"({m['irl_plus_improve_env_steps'][0]:,.0f}) | "
+                f"{f(m, 'constraint_only_final')} | {f(m, 'sac_continued_final')} | "
+                f"{f(m, 'agent_final')} |")
+    return "\n".join(lines) + "\n"
+
+
+def find_runs(root: Path) -> list[Path]:
+    """The run folders under ``root`` (those with a config.json, not a method's copy)."""
+    return sorted(p.parent for p in root.rglob("config.json")
+                  if "+" not in p.parent.name and (p.parent / "agent").is_dir())
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """CLI entry point: read the runs, write the JSON and the table, print the table."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", type=Path,
+                   help="runs.tgz files of device calls, or folders of paper_tables.py runs")
+    p.add_argument("--records", type=Path, nargs="*", default=[],
+                   help="folders of paper_tables results files (e.g. results/paper): adds the "
+                        "improvement stage's budget and the runs' constraint only and SAC "
+                        "continued finals")
+    p.add_argument("--out", type=Path, default=Path("results/imitation_budget"))
+    args = p.parse_args(argv)
+    rows, skipped = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, src in enumerate(args.runs):
+            if not src.exists():
+                raise SystemExit(f"imitation_budget: {src} does not exist")
+            root = src
+            if src.is_file():
+                root = Path(tmp) / str(i)
+                with tarfile.open(src) as tf:
+                    keep = [m for m in tf.getmembers() if m.isfile()
+                            and Path(m.name).name in READ]
+                    tf.extractall(root, members=keep, filter="data")
+            for run_dir in find_runs(root):
+                try:
+                    row = run_row(run_dir, args.records)
+                except (FileNotFoundError, KeyError) as e:
+                    skipped.append({"source": str(src), "run": run_dir.name,
+                                    "why": f"{type(e).__name__}: {e}"})
+                    continue
+                if not row["seeds"]:
+                    skipped.append({"source": str(src), "run": run_dir.name,
+                                    "why": "no agent evaluations"})
+                    continue
+                rows.append({"source": str(src), **row, "summary": summarise(row)})
+    md = render(rows)
+    print(md)
+    args.out.mkdir(parents=True, exist_ok=True)
+    result = {"runs": rows, "skipped": skipped}
+    (args.out / "imitation_budget.json").write_text(json.dumps(result, indent=1))
+    (args.out / "imitation_budget.md").write_text(md)
+    return result
+
+
+if __name__ == "__main__":
+    main()
