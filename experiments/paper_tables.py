@@ -265,10 +265,10 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         "run": run_id, "device": rep.get("device"),
         "seeds": len(per_seed[rep["agent_label"]]),
         "preset": cfg["preset"],
-        # --theta-lr, --critic-warmup-updates, --improve-init-alpha of the run (None: the
-        # default); such runs go to results folders of their own (experiments/device/
-        # theta_lr.sh, critic_warmup.sh, improve_alpha.sh), not to the paper tables.
-        **{k: cfg.get(k) for k in run.IMPROVE_OPTIONS},
+        # --theta-lr, --critic-warmup-updates, --improve-init-alpha, --irl-iterations of the
+        # run (None: the default); such runs go to results folders of their own
+        # (experiments/device/theta_lr.sh, ..., irl_budget.sh), not to the paper tables.
+        **{k: cfg.get(k) for k in (*run.IMPROVE_OPTIONS, "irl_iterations")},
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
         "agent": per_seed[rep["agent_label"]],
         # The zero-action policy on the agent's evaluation episodes (a yardstick, not a method).

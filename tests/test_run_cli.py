@@ -212,6 +212,23 @@ def test_improve_init_alpha_is_validated_recorded_and_reaches_the_hyperparameter
     assert all(jax.tree_util.tree_leaves(same))
 
 
+def test_irl_iterations_sets_ml_irls_budget_and_a_resume_cannot_change_it(tmp_path):
+    """--irl-iterations N: the explanation runs N ML-IRL iterations (tiny preset: 3 by default,
+    each 4 envs x 10 vector steps after 32 warm-up steps), config.json keeps N, and a resume
+    that gives another N is refused (the explanations were made with this one)."""
+    with pytest.raises(SystemExit, match="--irl-iterations must be >= 1"):
+        run.main(PIPE + ["--out", str(tmp_path), "--name", "bad", "--irl-iterations", "0"])
+    assert not (tmp_path / "bad").exists()
+    d = run.main(PIPE + ["--out", str(tmp_path), "--name", "it2", "--methods", "constraint-only",
+                         "--irl-iterations", "2"])
+    assert json.loads((d / "config.json").read_text())["irl_iterations"] == 2
+    ex = json.loads((d / "explain" / "seed0" / "explanation.json").read_text())["metrics"]
+    assert ex["irl_iterations"] == 2 and ex["irl_env_steps"] == 32 + 2 * 4 * 10
+    assert len((d / "explain" / "seed0" / "irl_metrics.jsonl").read_text().splitlines()) == 2
+    with pytest.raises(RunDirError, match="irl_iterations=2, not 3"):
+        run.main(["--resume", str(d), "--no-progress", "--irl-iterations", "3"])
+
+
 @pytest.mark.slow
 def test_theta_lr_zero_freezes_the_shaping_and_resume_keeps_it(tmp_path):
     """--theta-lr 0: r_theta stays r in every chunk of shaping only (with the default step it

@@ -151,6 +151,8 @@ class PipelineConfig:
     improve_init_alpha: float | None = None
     """Starting entropy temperature of the improvement stage's inner SAC, learned from there
     (None: SACHParams's default, 1.0)."""
+    irl_iterations: int | None = None
+    """ML-IRL iterations of the explanation stage (None: the explanation preset's)."""
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -234,6 +236,8 @@ def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: in
         raise ValueError(f"unknown demo policy {cfg.demo_policy!r}; choose one of "
                          f"{', '.join(DEMO_POLICIES)}")
     ecfg = dataclasses.replace(explain_preset(cfg.explain_preset), progress=progress)
+    if cfg.irl_iterations is not None:
+        ecfg = dataclasses.replace(ecfg, irl=ecfg.irl.with_iterations(cfg.irl_iterations))
     outs = [run_dir / "explain" / f"seed{seed + i}" for i in range(seeds)]
     explanations: list = [None] * seeds
     for i, out in enumerate(outs):

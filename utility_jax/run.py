@@ -108,6 +108,11 @@ class RunArgs:
     demo_policy: Literal["deterministic", "stochastic"] = "deterministic"
     """Which policy of the agent is demonstrated to the explanation: deterministic (the one whose
     return is reported as the agent's) or stochastic (its sampled actions, as in training)."""
+    irl_iterations: Optional[int] = None
+    """ML-IRL iterations of the explanation stage (default: the preset's, 40 for gpu). Each adds
+    the inner SAC's steps_per_chunk vector steps (3,200 env steps and 200 updates for gpu), so
+    this is pi_hat's RL budget (docs/explain.md, "Budget"). Kept by --resume and a run from a
+    bundle (the explanation was made with it)."""
     agent_only: bool = False
     """Run only the agent and evaluate stages. A resumed --agent-only run stays one unless
     --no-agent-only is given, which goes on to the explanation and improvement stages."""
@@ -143,6 +148,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
         "agent_algo": args.agent_algo, "improve_chunks": args.improve_chunks,
         "budget_fraction": args.budget_fraction, "budget_reference": args.budget_reference,
         "demo_policy": args.demo_policy, "agent_only": args.agent_only,
+        "irl_iterations": args.irl_iterations,
         **{k: getattr(args, k) for k in IMPROVE_OPTIONS},
         "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
@@ -159,16 +165,17 @@ def _check_resume(run_dir: Path, args: RunArgs) -> dict:
         raise RunDirError(f"{run_dir} is not a run directory (no config.json): pass the folder "
                           "that an earlier `python -m utility_jax.run` created")
     saved = json.loads(cfg_path.read_text())
-    for field in ("task", "delay", "episode_length"):
-        if field in args._explicit and saved[field] != getattr(args, field):
+    for field in ("task", "delay", "episode_length", "irl_iterations"):
+        if field in args._explicit and saved.get(field) != getattr(args, field):
             raise RunDirError(
-                f"{run_dir} is a run of {field}={saved[field]!r}, not {getattr(args, field)!r}: "
-                f"drop --{field.replace('_', '-')} to resume it, or start a new run")
+                f"{run_dir} is a run of {field}={saved.get(field)!r}, not "
+                f"{getattr(args, field)!r}: drop --{field.replace('_', '-')} to resume it, or "
+                "start a new run")
     return saved
 
 
 BUNDLE_FIELDS = ("task", "delay", "episode_length", "seeds", "seed", "agent_algo", "preset",
-                 "demo_policy")
+                 "demo_policy", "irl_iterations")
 """The RunArgs fields a run from a bundle takes from the bundle's run (they made its agent and
 explanations); the improvement's options (methods, budget, chunks, IMPROVE_OPTIONS) are its own."""
 AGENT_OVERRIDES = ("total_env_steps", "num_envs", "grad_updates_per_step", "steps_per_chunk")
@@ -255,7 +262,7 @@ def main(argv: list[str] | None = None) -> Path:
     elif args.resume is not None:
         saved = _check_resume(Path(args.resume), args)
         for field in ("task", "delay", "episode_length", "seeds", "seed", "budget_fraction",
-                      "budget_reference", "improve_chunks", *IMPROVE_OPTIONS):
+                      "budget_reference", "improve_chunks", "irl_iterations", *IMPROVE_OPTIONS):
             if field in saved:
                 setattr(args, field, saved[field])
         # Run directories from before --demo-policy demonstrated the stochastic policy.
@@ -293,6 +300,8 @@ def main(argv: list[str] | None = None) -> Path:
         raise SystemExit("--seeds must be >= 1")
     if args.improve_chunks is not None and args.improve_chunks < 1:
         raise SystemExit("--improve-chunks must be >= 1")
+    if args.irl_iterations is not None and args.irl_iterations < 1:
+        raise SystemExit(f"--irl-iterations must be >= 1 (got {args.irl_iterations})")
     if args.theta_lr is not None and not args.theta_lr >= 0:
         raise SystemExit(f"--theta-lr must be >= 0 (got {args.theta_lr}); 0 freezes the shaping")
     if args.critic_warmup_updates is not None and args.critic_warmup_updates < 0:
@@ -440,7 +449,8 @@ def main(argv: list[str] | None = None) -> Path:
                           methods=check_methods(args.methods, args.agent_algo),
                           agent_algo=args.agent_algo, method_preset=preset,
                           demo_policy=args.demo_policy, theta_lr=args.theta_lr,
-                          improve_init_alpha=args.improve_init_alpha)
+                          improve_init_alpha=args.improve_init_alpha,
+                          irl_iterations=args.irl_iterations)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,
                           progress=args.progress, checkpoint_every=args.checkpoint_every,
                           mesh=mesh)
