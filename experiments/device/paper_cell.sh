@@ -24,7 +24,7 @@ cp "$log" "$OUT/"; cp -r "${PAPER_OUT:-/tmp/paper_out}" "$OUT/paper"
 # runs.tgz holds the logs of methods run at once (--jobs; /tmp/pw/*.log) too: at most 8 files
 # come back from a call, so they are not copied one by one.
 (cd /tmp/pw && tar czf "$OUT/runs.tgz" --exclude=checkpoints --exclude=explanation_state \
-    --exclude='*.png' --exclude='buffer*' .)
+    --exclude=irl_progress --exclude='*.png' --exclude='buffer*' .)
 # The run's bundle (utility_jax.portable: agent records, explanations without Q_omega, and the
 # run's records; about 0.3 MB a seed) when its explanation is done: commit it under
 # results/bundles/, and later calls run UTILITY's variants on the same agent without training

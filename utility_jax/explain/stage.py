@@ -5,14 +5,20 @@ stage calls; ``run_explanation_batched(env, policy_fn, actors, cfg, out_dirs, ke
 agents (actors stacked on a seed axis) at once, every program vmapped over the seeds. Each numerical
 step is one jitted program (compiled once); the only Python loop is the host loop over ML-IRL
 iterations (one jitted iteration each, with the state donated), which prints progress and writes
-``irl_metrics.jsonl``. Wall times of the parts (compile included; for all seeds of a batch) are
+``irl_metrics.jsonl``, and every ``ExplainConfig.irl_checkpoint_every`` iterations saves ML-IRL's
+state under the first seed's folder (``irl_progress/``), so that a stage cut short (a device
+call's time limit) goes on from there when it is run again with the same configuration, keys
+and agents, with the same result (tested); the folder is removed once the explanation is saved.
+Wall times of the parts (compile included; for all seeds of a batch) are
 recorded in ``metrics["time_*"]``, with ``metrics["batched_seeds"]`` the number of seeds."""
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
@@ -20,6 +26,7 @@ from typing import Any, Callable, NamedTuple
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from utility_jax.agents.sac import SACNets
 from utility_jax.aot import AheadOfTime, Program
@@ -87,11 +94,19 @@ class ExplainConfig:
     the main thread before the next is traced. The results do not depend on it."""
     progress: bool = True
     """Print one line per 10% of the ML-IRL iterations."""
+    irl_checkpoint_every: int = 10
+    """Save ML-IRL's state (all seeds of the batch: networks, optimisers, the inner SAC's replay
+    buffer) every this many iterations and after the last one, under ``irl_progress/`` of the
+    first seed's folder, so that an interrupted stage resumes ML-IRL there (0: never). The
+    results do not depend on it."""
 
     def validate(self) -> "ExplainConfig":
         """Raise ValueError for an impossible configuration."""
         if self.num_demos < 1:
             raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
+        if self.irl_checkpoint_every < 0:
+            raise ValueError(f"irl_checkpoint_every must be >= 0, got "
+                             f"{self.irl_checkpoint_every}")
         self.irl.validate()
         self.mc.validate()
         self.misleading.validate()
@@ -300,6 +315,55 @@ def _fmt(recs: list[dict], name: str, spec: str = ".2f") -> str:
     return vals[0] if len(vals) == 1 else "[" + ", ".join(vals) + "]"
 
 
+IRL_PROGRESS = "irl_progress"
+"""The folder (in the first seed's output folder) of ML-IRL's state during the stage."""
+
+
+def _irl_fingerprint(cfg: ExplainConfig, hp: ExplainHParams, keys: jax.Array, demos: Demos,
+                     outs: list[Path]) -> str:
+    """What ML-IRL's iterations depend on (its config, hyperparameters, keys, the demonstrations,
+    hence the agents, and the output folders): a saved state is resumed only when it matches."""
+    h = hashlib.sha256()
+    h.update(json.dumps(dataclasses.asdict(cfg.irl), sort_keys=True, default=str).encode())
+    h.update(json.dumps([str(o.resolve()) for o in outs]).encode())
+    for x in jax.tree_util.tree_leaves((hp.irl, keys, demos.obs, demos.action, demos.valid)):
+        a = np.asarray(jax.device_get(x))
+        h.update(str((a.shape, a.dtype)).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _resume_irl(ckpt_dir: Path, fingerprint: str, n_it: int, template: Any, outs: list[Path],
+                progress: bool) -> tuple[int, Any, list[list[dict]]]:
+    """(iterations done, ML-IRL state, each seed's metric lines) of the saved ML-IRL state in
+    ``ckpt_dir`` when it matches ``fingerprint``; (0, None, []) when there is none, it is of
+    another configuration, unreadable, or its metric lines are missing."""
+    from utility_jax.checkpoint import latest_checkpoint, read_meta, restore_checkpoint
+    from utility_jax.errors import CheckpointError
+
+    path = latest_checkpoint(ckpt_dir)
+    if path is None:
+        return 0, None, []
+    try:
+        meta = read_meta(path)
+        done = int(meta["index"])
+        if meta.get("fingerprint") != fingerprint or not 0 < done <= n_it:
+            _log(f"ML-IRL: the saved state in {ckpt_dir} is of another configuration, agent or "
+                 "key: ML-IRL starts again", progress)
+            return 0, None, []
+        lines = [(o / "irl_metrics.jsonl").read_text().splitlines()[:done] for o in outs]
+        if any(len(ln) < done for ln in lines):
+            raise CheckpointError(f"irl_metrics.jsonl has fewer than {done} lines")
+        histories = [[json.loads(x) for x in ln] for ln in lines]
+        state = restore_checkpoint(path, template)
+    except (CheckpointError, OSError, ValueError, KeyError) as e:
+        _log(f"ML-IRL: the saved state in {ckpt_dir} cannot be resumed ({e}): ML-IRL starts "
+             "again", progress)
+        return 0, None, []
+    _log(f"ML-IRL: resumed after iteration {done}/{n_it} from {path}", progress)
+    return done, state, histories
+
+
 def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs: list,
              keys: jax.Array, hp: ExplainHParams, batched: bool) -> list[Explanation]:
     """``_explain_with`` and a pool of compile threads, whose unstarted compiles are dropped if
@@ -421,17 +485,33 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
 
     # ---- high level: ML-IRL ------------------------------------------------------------------
     t = time.perf_counter()
-    st = p_init(k_irl, demos, hp.irl)
-    histories: list[list[dict]] = [[] for _ in range(S)]
     n_it = irl.num_iterations
+    every = cfg.irl_checkpoint_every
+    ckpt_dir = outs[0] / IRL_PROGRESS
+    fingerprint = _irl_fingerprint(cfg, hp, keys, demos, outs) if every else ""
+    done, st, histories = (_resume_irl(ckpt_dir, fingerprint, n_it, st_, outs, cfg.progress)
+                           if every else (0, None, []))
+    if done == 0:
+        shutil.rmtree(ckpt_dir, ignore_errors=True)
+        st = p_init(k_irl, demos, hp.irl)
+        histories = [[] for _ in range(S)]
     with contextlib.ExitStack() as stack:
         files = [stack.enter_context((o / "irl_metrics.jsonl").open("w")) for o in outs]
-        for i in range(n_it):
+        for f, hist in zip(files, histories, strict=True):
+            f.writelines(json.dumps(rec) + "\n" for rec in hist)
+        for i in range(done, n_it):
             st, m = p_iter(st, demos, hp.irl)
             recs = _per_seed(m, S)
             for f, hist, rec in zip(files, histories, recs, strict=True):
                 hist.append(rec)
                 f.write(json.dumps(rec) + "\n")
+                f.flush()
+            if every and ((i + 1) % every == 0 or i + 1 == n_it):
+                from utility_jax.checkpoint import save_checkpoint
+
+                # Before the next iteration donates ``st`` (the save is synchronous).
+                save_checkpoint(ckpt_dir, i + 1, st, {"fingerprint": fingerprint,
+                                                      "num_iterations": n_it}, keep=1)
             if cfg.progress and (i + 1) % max(1, n_it // 10) == 0:
                 _log(f"ML-IRL {i + 1}/{n_it}: stochastic pi_hat return "
                      f"{_fmt(recs, 'pi_hat_return_stochastic')}, "
@@ -493,6 +573,7 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
         metrics.update(reward_scale=float(ex.reward_scale.scale),
                        reward_shift=float(ex.reward_scale.shift),
                        irl_iterations=n_it, irl_env_steps=int(cfg.irl.sac.total_env_steps),
+                       irl_resumed_after=done,
                        mc_rollouts=int(cfg.mc.num_pairs * cfg.mc.num_rollouts),
                        mc_env_steps=int(cfg.mc.num_pairs * cfg.mc.num_rollouts * T))
         metrics["viewer_written"] = _plot_report(out, env, cfg, d_i, r_i, ex, histories[i],
@@ -513,6 +594,7 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
             pair_extras=fid_pairs[i])
         exs[i] = ex.replace(metrics=metrics)
         save_explanation(out, exs[i])
+    shutil.rmtree(ckpt_dir, ignore_errors=True)
     where = outs[0] if S == 1 else f"{S} folders ({outs[0]}, ...)"
     _log(f"wrote {where}: explanation.json, pictures and {STATE_DIR}/ in "
          f"{time.perf_counter() - t_all:.1f}s", cfg.progress)
