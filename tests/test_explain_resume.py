@@ -19,7 +19,7 @@ from utility_jax.explain import run_explanation_batched, stage
 def test_an_explanation_cut_inside_ml_irl_resumes_to_the_uninterrupted_result(tmp_path,
                                                                               monkeypatch):
     env, cfg, policy_fn, actors, keys = _setup()
-    cfg = dataclasses.replace(cfg, irl_checkpoint_every=1, viewer=False, progress=False)
+    cfg = dataclasses.replace(cfg, irl_checkpoint_s=0.0, viewer=False, progress=False)
     n_it = cfg.irl.sac.num_chunks
     assert n_it == 3
     full_dirs = [tmp_path / "full" / f"seed{i}" for i in range(2)]
@@ -71,7 +71,7 @@ def test_an_explanation_cut_inside_ml_irl_resumes_to_the_uninterrupted_result(tm
         assert got == want and len(got) == n_it
 
 
-def test_irl_checkpoint_every_is_validated():
+def test_irl_checkpoint_s_is_validated():
     _, cfg, *_ = _setup()
-    with pytest.raises(ValueError, match="irl_checkpoint_every must be >= 0"):
-        dataclasses.replace(cfg, irl_checkpoint_every=-1).validate()
+    with pytest.raises(ValueError, match="irl_checkpoint_s must be >= 0 or None"):
+        dataclasses.replace(cfg, irl_checkpoint_s=-1.0).validate()

@@ -9,7 +9,7 @@
 # cells on hopper (sessions 44-45, H200), 158 s of 276 s on walker2d where four baselines ran
 # beside it (session 43), so 120 iterations add about 80-320 s; with the agent (191 s on
 # walker2d) and the methods (about 210 s at once) the cell takes two calls on a warm machine
-# (the run directory /tmp/pw/NAME is resumed, ML-IRL from its state saved every 10 iterations).
+# (the run directory /tmp/pw/NAME is resumed, ML-IRL from its state saved once a minute).
 # The records go to /tmp/irl_out, not to the paper tables: merge them with
 # `python experiments/paper_tables.py --merge /work/.device/N/paper --out results/irl_budget`.
 # Usage: bash experiments/device/irl_budget.sh SECONDS [NAME]

@@ -5,8 +5,9 @@ stage calls; ``run_explanation_batched(env, policy_fn, actors, cfg, out_dirs, ke
 agents (actors stacked on a seed axis) at once, every program vmapped over the seeds. Each numerical
 step is one jitted program (compiled once); the only Python loop is the host loop over ML-IRL
 iterations (one jitted iteration each, with the state donated), which prints progress and writes
-``irl_metrics.jsonl``, and every ``ExplainConfig.irl_checkpoint_every`` iterations saves ML-IRL's
-state under the first seed's folder (``irl_progress/``), so that a stage cut short (a device
+``irl_metrics.jsonl``, and after an iteration that ends ``ExplainConfig.irl_checkpoint_s`` seconds
+or more after the last save saves ML-IRL's state under the first seed's folder
+(``irl_progress/``), so that a stage cut short (a device
 call's time limit) goes on from there when it is run again with the same configuration, keys
 and agents, with the same result (tested); the folder is removed once the explanation is saved.
 Wall times of the parts (compile included; for all seeds of a batch) are
@@ -94,19 +95,22 @@ class ExplainConfig:
     the main thread before the next is traced. The results do not depend on it."""
     progress: bool = True
     """Print one line per 10% of the ML-IRL iterations."""
-    irl_checkpoint_every: int = 10
+    irl_checkpoint_s: float | None = 60.0
     """Save ML-IRL's state (all seeds of the batch: networks, optimisers, the inner SAC's replay
-    buffer) every this many iterations and after the last one, under ``irl_progress/`` of the
-    first seed's folder, so that an interrupted stage resumes ML-IRL there (0: never). The
+    buffer; 188 MB for 5 walker2d seeds at the gpu preset) after the first iteration that ends
+    this many seconds or more after ML-IRL began or was last saved, under ``irl_progress/`` of
+    the first seed's folder, so that an interrupted stage resumes ML-IRL there; 0: after every
+    iteration, None: never. By time, not by iterations, so that a short ML-IRL (8 s for 5 ant
+    seeds on an H200) is not slowed by saves (1.5-2 s each for 196 MB on the dev CPU). The
     results do not depend on it."""
 
     def validate(self) -> "ExplainConfig":
         """Raise ValueError for an impossible configuration."""
         if self.num_demos < 1:
             raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
-        if self.irl_checkpoint_every < 0:
-            raise ValueError(f"irl_checkpoint_every must be >= 0, got "
-                             f"{self.irl_checkpoint_every}")
+        if self.irl_checkpoint_s is not None and not self.irl_checkpoint_s >= 0:
+            raise ValueError(f"irl_checkpoint_s must be >= 0 or None, got "
+                             f"{self.irl_checkpoint_s}")
         self.irl.validate()
         self.mc.validate()
         self.misleading.validate()
@@ -486,11 +490,11 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
     # ---- high level: ML-IRL ------------------------------------------------------------------
     t = time.perf_counter()
     n_it = irl.num_iterations
-    every = cfg.irl_checkpoint_every
+    every_s = cfg.irl_checkpoint_s
     ckpt_dir = outs[0] / IRL_PROGRESS
-    fingerprint = _irl_fingerprint(cfg, hp, keys, demos, outs) if every else ""
+    fingerprint = _irl_fingerprint(cfg, hp, keys, demos, outs) if every_s is not None else ""
     done, st, histories = (_resume_irl(ckpt_dir, fingerprint, n_it, st_, outs, cfg.progress)
-                           if every else (0, None, []))
+                           if every_s is not None else (0, None, []))
     if done == 0:
         shutil.rmtree(ckpt_dir, ignore_errors=True)
         st = p_init(k_irl, demos, hp.irl)
@@ -499,6 +503,7 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
         files = [stack.enter_context((o / "irl_metrics.jsonl").open("w")) for o in outs]
         for f, hist in zip(files, histories, strict=True):
             f.writelines(json.dumps(rec) + "\n" for rec in hist)
+        t_saved = time.perf_counter()
         for i in range(done, n_it):
             st, m = p_iter(st, demos, hp.irl)
             recs = _per_seed(m, S)
@@ -506,12 +511,13 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
                 hist.append(rec)
                 f.write(json.dumps(rec) + "\n")
                 f.flush()
-            if every and ((i + 1) % every == 0 or i + 1 == n_it):
+            if every_s is not None and time.perf_counter() - t_saved >= every_s:
                 from utility_jax.checkpoint import save_checkpoint
 
                 # Before the next iteration donates ``st`` (the save is synchronous).
                 save_checkpoint(ckpt_dir, i + 1, st, {"fingerprint": fingerprint,
                                                       "num_iterations": n_it}, keep=1)
+                t_saved = time.perf_counter()
             if cfg.progress and (i + 1) % max(1, n_it // 10) == 0:
                 _log(f"ML-IRL {i + 1}/{n_it}: stochastic pi_hat return "
                      f"{_fmt(recs, 'pi_hat_return_stochastic')}, "
