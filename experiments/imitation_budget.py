@@ -18,7 +18,8 @@ irl_metrics.jsonl.
         --records results/paper results/theta_lr results/critic_warmup \\
         --out results/imitation_budget
 
-writes ``imitation_budget.json`` and ``imitation_budget.md`` under ``--out``. A run without the
+writes ``imitation_budget.json``, ``imitation_budget.md`` and ``imitation_budget.png`` (one
+panel per run: the agent's curve, pi_hat at ML-IRL's budget, the finals) under ``--out``. A run without the
 agent's curve or the explanations is named in the JSON's ``skipped``.
 """
 
@@ -125,7 +126,9 @@ def run_row(run_dir: Path, records_dirs: list[Path] = ()) -> dict:
                     np.interp(irl_steps + improve, steps, ret))
                 seeds[-1]["irl_plus_improve_env_steps"] = irl_steps + improve
     return {"run": run_dir.name, "task": cfg["task"], "delay": cfg["delay"],
-            "episode_length": cfg["episode_length"], "seeds": seeds}
+            "episode_length": cfg["episode_length"], "seeds": seeds,
+            "curves": {str(s): {"env_steps": curves[s][0].tolist(),
+                                "eval_return": curves[s][1].tolist()} for s in sorted(curves)}}
 
 
 def _mean_std(xs: list[float]) -> tuple[float, float]:
@@ -168,6 +171,51 @@ def render(rows: list[dict]) -> str:
                 f"{f(m, 'constraint_only_final')} | {f(m, 'sac_continued_final')} | "
                 f"{f(m, 'agent_final')} |")
     return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    """One panel per run: the agent's seed-mean evaluation curve (band: ± one sample std over
+    seeds, on the evaluation steps the seeds share), pi_hat's seed mean at ML-IRL's env steps and
+    at its updates (as the agent's env steps), and constraint only's final at ML-IRL's plus the
+    improvement's env steps, with SAC continued's at the agent's steps plus the improvement's."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(rows)
+    cols = min(n, 4)
+    fig, axes = plt.subplots((n + cols - 1) // cols, cols, figsize=(4.2 * cols,
+                             3.4 * ((n + cols - 1) // cols)), squeeze=False)
+    for ax, r in zip(axes.flat, rows, strict=False):  # the grid may have empty panels
+        curves = list(r["curves"].values())
+        steps = np.array(curves[0]["env_steps"])
+        rets = np.array([c["eval_return"][:len(steps)] for c in curves
+                         if len(c["eval_return"]) >= len(steps)])
+        mean, std = rets.mean(0), rets.std(0, ddof=1) if len(rets) > 1 else 0 * rets[0]
+        ax.plot(steps / 1e6, mean, color="C0", label="agent's SAC (seed mean)")
+        ax.fill_between(steps / 1e6, mean - std, mean + std, color="C0", alpha=0.2)
+        m = r["summary"]
+        ph = m["pi_hat"][0]
+        ax.plot([m["irl_env_steps"][0] / 1e6, m["agent_env_steps_same_updates"][0] / 1e6],
+                [ph, ph], "o-", color="C3", label="pi_hat at ML-IRL's env steps / updates")
+        if "constraint_only_final" in m:
+            ax.plot(m["irl_plus_improve_env_steps"][0] / 1e6, m["constraint_only_final"][0], "s",
+                    color="C2", label="constraint only, final")
+        if "sac_continued_final" in m:
+            extra = m["irl_plus_improve_env_steps"][0] - m["irl_env_steps"][0]
+            ax.plot((steps[-1] + extra) / 1e6, m["sac_continued_final"][0], "^", color="C1",
+                    label="SAC continued, final")
+        ax.set_title(f"{r['run']} ({len(r['seeds'])} seeds)", fontsize=9)
+        ax.set_xlabel("env steps per seed (M)")
+        ax.set_ylabel("ground-truth return")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def find_runs(root: Path) -> list[Path]:
@@ -217,6 +265,8 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"runs": rows, "skipped": skipped}
     (args.out / "imitation_budget.json").write_text(json.dumps(result, indent=1))
     (args.out / "imitation_budget.md").write_text(md)
+    if rows:
+        plot(rows, args.out / "imitation_budget.png")
     return result
 
 

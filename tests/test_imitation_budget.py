@@ -86,6 +86,8 @@ def test_an_archive_reads_as_its_folder_and_incomplete_runs_are_named(tmp_path):
     assert got[0]["runs"][0]["seeds"] == got[1]["runs"][0]["seeds"]
     md = (tmp_path / "out1" / "imitation_budget.md").read_text()
     assert "| delayed_walker2d_s2 | 2 | 80.0 ± 70.7 |" in md
-    assert json.loads((tmp_path / "out1" / "imitation_budget.json").read_text())["runs"]
+    doc = json.loads((tmp_path / "out1" / "imitation_budget.json").read_text())
+    assert doc["runs"][0]["curves"]["4"]["eval_return"] == [110.0, 120.0, 130.0]
+    assert (tmp_path / "out1" / "imitation_budget.png").stat().st_size > 10_000
     with pytest.raises(SystemExit, match="does not exist"):
         ib.main([str(tmp_path / "none.tgz"), "--out", str(tmp_path / "x")])
