@@ -19,8 +19,8 @@ irl_metrics.jsonl.
         --out results/imitation_budget
 
 writes ``imitation_budget.json``, ``imitation_budget.md`` and ``imitation_budget.png`` (one
-panel per run: the agent's curve, pi_hat at ML-IRL's budget, the finals) under ``--out``. A run without the
-agent's curve or the explanations is named in the JSON's ``skipped``.
+panel per run: the agent's curve, pi_hat at ML-IRL's budget, the finals) under ``--out``. A
+run without the agent's curve or the explanations is named in the JSON's ``skipped``.
 """
 
 from __future__ import annotations
