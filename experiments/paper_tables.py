@@ -48,6 +48,12 @@ from typing import Any
 
 import numpy as np
 
+PAPER_OUT = Path("results/paper")
+"""Where the paper tables' records are kept (``--out``'s default): runs at the defaults only."""
+PROBE_OPTIONS = ("theta_lr", "critic_warmup_updates", "improve_init_alpha", "irl_iterations")
+"""`utility_jax.run` options that a record keeps (None: the default). A record with one set is a
+probe's, for a results folder of its own: `merge` refuses it into `PAPER_OUT`."""
+
 SETTINGS = {"delayed": (20, 100), "dense": (0, 100), "delayed1000": (20, 1000),
             "dense1000": (0, 1000)}
 """setting -> (delay, episode length)."""
@@ -268,7 +274,7 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         # --theta-lr, --critic-warmup-updates, --improve-init-alpha, --irl-iterations of the
         # run (None: the default); such runs go to results folders of their own
         # (experiments/device/theta_lr.sh, ..., irl_budget.sh), not to the paper tables.
-        **{k: cfg.get(k) for k in (*run.IMPROVE_OPTIONS, "irl_iterations")},
+        **{k: cfg.get(k) for k in PROBE_OPTIONS},
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
         "agent": per_seed[rep["agent_label"]],
         # The zero-action policy on the agent's evaluation episodes (a yardstick, not a method).
@@ -506,6 +512,13 @@ def merge(sources: list[Path], out: Path) -> dict[str, int]:
             if diff:
                 raise SystemExit(f"[paper_tables] {f} and {dest} differ in {', '.join(diff)}: "
                                  "not merged (results of another cell?)")
+            probes = sorted({k for r in src["runs"] for k in PROBE_OPTIONS
+                             if r.get(k) is not None})
+            repo = Path(__file__).resolve().parents[1]
+            if probes and out.resolve() in (PAPER_OUT.resolve(), (repo / PAPER_OUT).resolve()):
+                raise SystemExit(f"[paper_tables] {f} holds runs with {', '.join(probes)} set, "
+                                 f"which the paper tables ({PAPER_OUT}) keep at their defaults: "
+                                 "merge it into a folder of its own (--out results/PROBE)")
             have = {(r.get("run"), tuple(sorted(r["methods"]))) for r in data["runs"]}
             new = [r for r in src["runs"]
                    if (r.get("run"), tuple(sorted(r["methods"]))) not in have]

@@ -561,6 +561,33 @@ def test_merge_appends_a_device_calls_records_once_and_refuses_another_cells(tmp
     assert len(json.loads((out / "delayed_ant.json").read_text())["runs"]) == 3
 
 
+def test_merge_keeps_probe_runs_out_of_the_paper_tables(tmp_path, monkeypatch):
+    """A record with a probe option set (--theta-lr, ..., --irl-iterations) is refused into the
+    paper tables' folder, whose runs are at the defaults, and merges into a folder of its own."""
+    from utility_jax import run
+
+    pt = load_experiment("paper_tables")
+    assert set(pt.PROBE_OPTIONS) == set(run.IMPROVE_OPTIONS) | {"irl_iterations"}
+    paper = tmp_path / "results" / "paper"
+    monkeypatch.setattr(pt, "PAPER_OUT", paper)
+
+    def results(**opts):
+        return {"task": "ant", "setting": "delayed", "agent_algo": "sac", "delay": 20,
+                "episode_length": 100, "runs": [{"run": "p", "agent": [0.0], **opts, "methods": {
+                    "sac": {"label": "SAC continued", "final_per_seed": [1.0], "wall_s": 1.0}}}]}
+
+    call = tmp_path / "call"
+    call.mkdir()
+    (call / "delayed_ant.json").write_text(json.dumps(results(theta_lr=None,
+                                                              irl_iterations=120)))
+    with pytest.raises(SystemExit, match="irl_iterations set.*--out results/PROBE"):
+        pt.merge([call], paper)
+    assert not (paper / "delayed_ant.json").exists()
+    assert pt.merge([call], tmp_path / "results" / "irl_budget") == {"delayed_ant.json": 1}
+    (call / "delayed_ant.json").write_text(json.dumps(results(theta_lr=None)))
+    assert pt.merge([call], paper) == {"delayed_ant.json": 1}  # at the defaults
+
+
 def test_merge_takes_a_header_field_an_older_file_lacks_from_its_records(tmp_path):
     """A results file from before ``agent_algo`` was a header field (session 36's delayed ant)
     takes it from its records: a SAC call merges into it and the header is written; a file whose
