@@ -54,6 +54,15 @@ PROBE_OPTIONS = ("theta_lr", "critic_warmup_updates", "improve_init_alpha", "irl
 """`utility_jax.run` options that a record keeps (None: the default). A record with one set is a
 probe's, for a results folder of its own: `merge` refuses it into `PAPER_OUT`."""
 
+
+
+def is_paper_out(out: Path) -> bool:
+    """Whether ``out`` is the paper tables' folder (`PAPER_OUT`, from the working directory or
+    from the repository's root)."""
+    repo = Path(__file__).resolve().parents[1]
+    return Path(out).resolve() in (PAPER_OUT.resolve(), (repo / PAPER_OUT).resolve())
+
+
 SETTINGS = {"delayed": (20, 100), "dense": (0, 100), "delayed1000": (20, 1000),
             "dense1000": (0, 1000)}
 """setting -> (delay, episode length)."""
@@ -514,8 +523,7 @@ def merge(sources: list[Path], out: Path) -> dict[str, int]:
                                  "not merged (results of another cell?)")
             probes = sorted({k for r in src["runs"] for k in PROBE_OPTIONS
                              if r.get(k) is not None})
-            repo = Path(__file__).resolve().parents[1]
-            if probes and out.resolve() in (PAPER_OUT.resolve(), (repo / PAPER_OUT).resolve()):
+            if probes and is_paper_out(out):
                 raise SystemExit(f"[paper_tables] {f} holds runs with {', '.join(probes)} set, "
                                  f"which the paper tables ({PAPER_OUT}) keep at their defaults: "
                                  "merge it into a folder of its own (--out results/PROBE)")
@@ -879,6 +887,11 @@ def main(argv: list[str] | None = None) -> None:
         print(md)
         (a.out / "tables.md").write_text(md)
         return
+    flags = {"--" + k.replace("_", "-") for k in PROBE_OPTIONS}
+    given = sorted({x.split("=")[0] for x in a.extra} & flags)
+    if given and is_paper_out(a.out):
+        p.error(f"{', '.join(given)} makes a probe, not a paper-table run: give it a results "
+                "folder of its own (--out results/PROBE)")
     for task in a.task:
         run_cell(task, a.setting, a.methods, a.seeds, a.out, a.preset, a.work, a.extra,
                  name=a.name if len(a.task) == 1 else None, algo=a.agent_algo, jobs=a.jobs,

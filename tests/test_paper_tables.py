@@ -561,7 +561,7 @@ def test_merge_appends_a_device_calls_records_once_and_refuses_another_cells(tmp
     assert len(json.loads((out / "delayed_ant.json").read_text())["runs"]) == 3
 
 
-def test_merge_keeps_probe_runs_out_of_the_paper_tables(tmp_path, monkeypatch):
+def test_merge_keeps_probe_runs_out_of_the_paper_tables(tmp_path, monkeypatch, capsys):
     """A record with a probe option set (--theta-lr, ..., --irl-iterations) is refused into the
     paper tables' folder, whose runs are at the defaults, and merges into a folder of its own."""
     from utility_jax import run
@@ -586,6 +586,12 @@ def test_merge_keeps_probe_runs_out_of_the_paper_tables(tmp_path, monkeypatch):
     assert pt.merge([call], tmp_path / "results" / "irl_budget") == {"delayed_ant.json": 1}
     (call / "delayed_ant.json").write_text(json.dumps(results(theta_lr=None)))
     assert pt.merge([call], paper) == {"delayed_ant.json": 1}  # at the defaults
+    for probe in (["--irl-iterations", "3"], ["--theta-lr=1e-4"]):
+        with pytest.raises(SystemExit):  # before any run: a probe needs a folder of its own
+            pt.main(["--task", "point_mass", "--out", str(paper), "--work", str(tmp_path / "w"),
+                     "--", *probe])
+        assert "makes a probe, not a paper-table run" in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()
 
 
 def test_merge_takes_a_header_field_an_older_file_lacks_from_its_records(tmp_path):
