@@ -172,6 +172,32 @@ def test_ml_irl_iterations_compile_once_and_move_the_reward():
     np.testing.assert_allclose(float(jnp.exp(st.sac.params.log_alpha)), 1.0, rtol=1e-6)
 
 
+def test_policy_samples_auto_uses_the_buffer_only_while_its_rows_are_recent():
+    """``policy_samples="auto"``: the learner's buffer while D's horizon T spans at most two
+    iterations (T <= 2 * steps_per_chunk, here 20), fresh rollouts beyond, where the iteration is
+    the explicit ``"rollouts"`` one; the explicit modes are kept whatever T."""
+    env = make_env("point_mass", delay=5, episode_length=30)
+    assert [_tiny_irl(env).samples_mode(t) for t in (10, 20, 21, 1000)] == [
+        "buffer", "buffer", "rollouts", "rollouts"]
+    assert _tiny_irl(env, policy_samples="buffer").samples_mode(1000) == "buffer"
+    assert _tiny_irl(env, policy_samples="rollouts").samples_mode(10) == "rollouts"
+    with pytest.raises(ValueError, match="policy_samples must be 'auto', 'buffer' or"):
+        _tiny_irl(env, policy_samples="recent").cfg.validate()
+    pol = lambda o, k: jnp.clip(o[:, 2:] / 0.2, -1.0, 1.0)
+    demos = jax.jit(lambda k: collect_demos(env, pol, k, 4))(jax.random.PRNGKey(0))
+    hp = IRLHParams(reward_lr=1e-2)
+    got = {}
+    for mode in ("auto", "rollouts", "buffer"):
+        irl = _tiny_irl(env, policy_samples=mode)
+        st = jax.jit(irl.init)(jax.random.PRNGKey(1), demos, hp)
+        st, m = jax.jit(irl.iteration)(st, demos, hp)
+        got[mode] = [np.asarray(x) for x in jax.tree_util.tree_leaves(
+            (st.reward_params, m["pi_hat_return_stochastic"]))]
+    for a, b in zip(got["auto"], got["rollouts"], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert any(not np.array_equal(a, b) for a, b in zip(got["auto"], got["buffer"], strict=True))
+
+
 @pytest.mark.slow
 def test_ml_irl_imitates_a_goal_reaching_agent_on_point_mass():
     # The agent heads straight for the goal (return about -2 at T=25; random is about -25).

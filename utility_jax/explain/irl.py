@@ -103,10 +103,15 @@ class IRLConfig:
     """Bound on |r_hat| (smooth clip)."""
     reward_steps: int = 1
     """Reward gradient steps per ML-IRL iteration."""
-    policy_samples: str = "buffer"
+    policy_samples: str = "auto"
     """Where E_{pi_hat}[r_hat] is estimated: ``"buffer"`` (the learner's last T vector steps,
-    ``sac.num_envs * T`` rows) or ``"rollouts"`` (``policy_episodes`` fresh episodes per
-    iteration; one more env-step program to compile)."""
+    ``sac.num_envs * T`` rows), ``"rollouts"`` (``policy_episodes`` fresh episodes per
+    iteration; one more env-step program to compile), or ``"auto"``: ``"buffer"`` while those T
+    vector steps lie within the last two iterations (T <= 2 * ``sac.steps_per_chunk``: the
+    T = 100 tasks), ``"rollouts"`` otherwise, where the buffer's rows would come from policies up
+    to T / steps_per_chunk - 1 iterations old (19 of 40 at T = 1000) and its training episodes,
+    the stochastic return's source, would end only every T / steps_per_chunk iterations
+    (`MLIRL.samples_mode`)."""
     policy_episodes: int = 16
     """Fresh stochastic pi_hat episodes (T steps each) per iteration, for E_{pi_hat}[r_hat], when
     ``policy_samples="rollouts"``."""
@@ -128,8 +133,8 @@ class IRLConfig:
         self.sac.validate()
         if self.rescale not in ("step", "return"):
             raise ValueError(f"rescale must be 'step' or 'return', got {self.rescale!r}")
-        if self.policy_samples not in ("buffer", "rollouts"):
-            raise ValueError("policy_samples must be 'buffer' or 'rollouts', got "
+        if self.policy_samples not in ("auto", "buffer", "rollouts"):
+            raise ValueError("policy_samples must be 'auto', 'buffer' or 'rollouts', got "
                              f"{self.policy_samples!r}")
         for name in ("reward_steps", "policy_episodes"):
             if getattr(self, name) < 1:
@@ -329,6 +334,13 @@ class MLIRL:
                          reward_opt=opt_state)
         return st, J[0], gnorm[0]
 
+    def samples_mode(self, length: int) -> str:
+        """``"buffer"`` or ``"rollouts"``: ``IRLConfig.policy_samples`` for episodes of
+        ``length`` steps, ``"auto"`` resolved (see there)."""
+        if self.cfg.policy_samples != "auto":
+            return self.cfg.policy_samples
+        return "buffer" if length <= 2 * self.cfg.sac.steps_per_chunk else "rollouts"
+
     def policy_samples(self, ts: TrainState, length: int):
         """pi_hat's samples from the learner's replay buffer: the rows of its last ``length``
         vector steps (``(obs, action, weight)``, [num_envs * length] each), the weight 0 for rows
@@ -345,7 +357,7 @@ class MLIRL:
         last T vector steps of the learner, or fresh rollouts), reward step(s)."""
         ts, m = self.sac.train_steps(st.sac, hp.sac, st.reward_params)
         key, k_roll = jax.random.split(st.key)
-        if self.cfg.policy_samples == "buffer":
+        if self.samples_mode(demos.length) == "buffer":
             pol = self.policy_samples(ts, demos.length)
             stochastic_return = m["train_return"]
         else:

@@ -579,7 +579,7 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
         metrics.update(reward_scale=float(ex.reward_scale.scale),
                        reward_shift=float(ex.reward_scale.shift),
                        irl_iterations=n_it, irl_env_steps=int(cfg.irl.sac.total_env_steps),
-                       irl_resumed_after=done,
+                       irl_resumed_after=done, irl_policy_samples=irl.samples_mode(T),
                        mc_rollouts=int(cfg.mc.num_pairs * cfg.mc.num_rollouts),
                        mc_env_steps=int(cfg.mc.num_pairs * cfg.mc.num_rollouts * T))
         metrics["viewer_written"] = _plot_report(out, env, cfg, d_i, r_i, ex, histories[i],
