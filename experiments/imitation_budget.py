@@ -67,15 +67,11 @@ def agent_curves(path: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
 
 def run_records(records_dirs: list[Path], run_id: str | None) -> dict[str, dict]:
     """method -> the paper_tables record of run ``run_id`` (its latest) in ``records_dirs``."""
-    out: dict[str, dict] = {}
+    from utility_jax.portable import run_records as records_of
+
     if run_id is None:
-        return out
-    for f in sorted(f for d in records_dirs for f in Path(d).glob("*.json")):
-        d = json.loads(f.read_text())
-        for r in d.get("runs", []) if isinstance(d, dict) else []:
-            if r.get("run") == run_id:
-                out.update({m: r for m in r["methods"]})
-    return out
+        return {}
+    return {m: r for d in records_dirs for r in records_of(d, run_id) for m in r["methods"]}
 
 
 def run_row(run_dir: Path, records_dirs: list[Path] = ()) -> dict:

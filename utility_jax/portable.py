@@ -62,7 +62,7 @@ def _seed_dirs(run_dir: Path, cfg: dict) -> list[tuple[int, Path]]:
     return [(first + i, run_dir / "explain" / f"seed{first + i}") for i in range(cfg["seeds"])]
 
 
-def _run_records(records_dir: Path, run_id: str) -> list[dict]:
+def run_records(records_dir: Path, run_id: str) -> list[dict]:
     """The records of run ``run_id`` in the paper_tables results files of ``records_dir``."""
     out = []
     for f in sorted(Path(records_dir).glob("*.json")):
@@ -131,7 +131,7 @@ def export_bundle(run_dir: Path, dest: Path, records_dir: Path | None = None) ->
             tar.add(d / "explanation.json", arcname=f"explain/seed{seed}/explanation.json")
             meta["explanation_metrics"][str(seed)] = ex.metrics
         if records_dir is not None and run_id is not None:
-            meta["records"] = _run_records(records_dir, run_id)
+            meta["records"] = run_records(records_dir, run_id)
         _add_bytes(tar, "bundle.json", json.dumps(meta, indent=1).encode())
     tmp.replace(dest)
     return dest

@@ -182,6 +182,15 @@ AGENT_OVERRIDES = ("total_env_steps", "num_envs", "grad_updates_per_step", "step
 """The RunArgs fields that change the agent's budget (not given with --from-bundle)."""
 
 
+def _saved_agent_config(algo: str, saved: dict):
+    """The agent's config of a run's config.json (or a bundle's copy of it), JSON lists back to
+    the tuples of the config dataclass."""
+    from utility_jax.agents.algos import ALGORITHMS
+
+    agent = {k: tuple(v) if isinstance(v, list) else v for k, v in saved["agent"].items()}
+    return ALGORITHMS[algo].config(**agent)
+
+
 def _read_bundle_or_exit(path: Path) -> dict:
     from utility_jax.portable import BundleError, read_bundle
 
@@ -235,7 +244,7 @@ def main(argv: list[str] | None = None) -> Path:
 
     import jax
 
-    from utility_jax.agents.algos import ALGORITHMS, actor_params, make_agent, run_agent, zero_action_actor
+    from utility_jax.agents.algos import actor_params, make_agent, run_agent, zero_action_actor
     from utility_jax.envs import make_env
     from utility_jax.errors import RunDirError
     from utility_jax.pipeline import check_methods
@@ -251,9 +260,7 @@ def main(argv: list[str] | None = None) -> Path:
         bundle = (Path(args.from_bundle), _read_bundle_or_exit(Path(args.from_bundle)))
         _adopt_bundle_config(args, bundle[1]["config"])
         preset = bundle[1]["config"]["preset"]
-        agent = {k: tuple(v) if isinstance(v, list) else v
-                 for k, v in bundle[1]["config"]["agent"].items()}
-        cfg = ALGORITHMS[args.agent_algo].config(**agent)
+        cfg = _saved_agent_config(args.agent_algo, bundle[1]["config"])
         run_dir = args.out / (args.name or f"{args.task}-{preset}-bundle-"
                                            f"{time.strftime('%Y%m%d-%H%M%S')}")
         if (run_dir / "config.json").exists():
@@ -276,8 +283,7 @@ def main(argv: list[str] | None = None) -> Path:
         if saved.get("from_bundle"):
             bundle = (Path(saved["from_bundle"]["file"]), saved["from_bundle"])
         preset = saved["preset"]
-        agent = {k: tuple(v) if isinstance(v, list) else v for k, v in saved["agent"].items()}
-        cfg = ALGORITHMS[args.agent_algo].config(**agent)
+        cfg = _saved_agent_config(args.agent_algo, saved)
         run_dir = Path(args.resume)
     else:
         preset = resolve_preset(args.preset)

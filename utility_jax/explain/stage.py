@@ -490,6 +490,8 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
     # ---- high level: ML-IRL ------------------------------------------------------------------
     t = time.perf_counter()
     n_it = irl.num_iterations
+    from utility_jax.checkpoint import save_checkpoint
+
     every_s = cfg.irl_checkpoint_s
     ckpt_dir = outs[0] / IRL_PROGRESS
     fingerprint = _irl_fingerprint(cfg, hp, keys, demos, outs) if every_s is not None else ""
@@ -512,8 +514,6 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
                 f.write(json.dumps(rec) + "\n")
                 f.flush()
             if every_s is not None and time.perf_counter() - t_saved >= every_s:
-                from utility_jax.checkpoint import save_checkpoint
-
                 # Before the next iteration donates ``st`` (the save is synchronous).
                 save_checkpoint(ckpt_dir, i + 1, st, {"fingerprint": fingerprint,
                                                       "num_iterations": n_it}, keep=1)
