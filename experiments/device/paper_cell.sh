@@ -9,22 +9,24 @@
 # SEEDS: vmapped seeds, 3 by default; AGENT_ALGO: sac by default, ppo / td3 for Tables 4-5;
 # JOBS: methods run at once once the agent exists, 1 by default: paper_tables.py --jobs;
 # PAPER_OUT: where the records go, /tmp/paper_out by default, copied to $OUT/paper; EXTRA: more
-# `utility_jax.run` options, e.g. "--theta-lr 1e-4", see theta_lr.sh).
+# `utility_jax.run` options, e.g. "--theta-lr 1e-4", see theta_lr.sh; OUT_TAG: a suffix of what
+# goes to $OUT, the log, paper/ and runs.tgz, so that two cells run at once keep theirs apart:
+# bundle_pair.sh).
 label=$1 seconds=$2 name=$3
 shift 3
 source experiments/device/setup.sh
-log=/tmp/${label}_log.txt
+log=/tmp/${label}${OUT_TAG:-}_log.txt
 timeout "$seconds" python experiments/paper_tables.py --task "${TASK:-ant}" \
     --setting "${SETTING:-delayed}" --seeds "${SEEDS:-3}" --agent-algo "${AGENT_ALGO:-sac}" \
     --jobs "${JOBS:-1}" --preset gpu --methods "$@" --out "${PAPER_OUT:-/tmp/paper_out}" \
     --work /tmp/pw --name "$name" --keep -- --improve-chunks 4 --no-progress ${EXTRA:-} 2>&1 \
     | tee -a "$log"
 echo "$label exit: ${PIPESTATUS[0]}"
-cp "$log" "$OUT/"; cp -r "${PAPER_OUT:-/tmp/paper_out}" "$OUT/paper"
+cp "$log" "$OUT/"; cp -r "${PAPER_OUT:-/tmp/paper_out}" "$OUT/paper${OUT_TAG:-}"
 # runs.tgz holds the logs of methods run at once (--jobs; /tmp/pw/*.log) too: at most 8 files
 # come back from a call, so they are not copied one by one.
-(cd /tmp/pw && tar czf "$OUT/runs.tgz" --exclude=checkpoints --exclude=explanation_state \
-    --exclude=irl_progress --exclude='*.png' --exclude='buffer*' .)
+(cd /tmp/pw && tar czf "$OUT/runs${OUT_TAG:-}.tgz" --exclude=checkpoints \
+    --exclude=explanation_state --exclude=irl_progress --exclude='*.png' --exclude='buffer*' .)
 # The run's bundle (utility_jax.portable: agent records, explanations without Q_omega, and the
 # run's records; about 0.3 MB a seed) when its explanation is done: commit it under
 # results/bundles/, and later calls run UTILITY's variants on the same agent without training
