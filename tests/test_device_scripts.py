@@ -3,6 +3,7 @@ the GPU machine, after the call's start-up time is spent."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 from pathlib import Path
 
@@ -19,3 +20,14 @@ def test_there_are_device_scripts():
 def test_device_script_parses(script):
     got = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
     assert got.returncode == 0, got.stderr
+
+
+@pytest.mark.parametrize("env", [{}, {"BUNDLE": "b.tgz"}, {"PROBE": "--theta-lr 1e-4"}])
+def test_bundle_pair_stops_with_its_usage_before_setup(env):
+    """Without both BUNDLE and PROBE it says how to call it, before installing anything."""
+    base = {k: v for k, v in os.environ.items() if k not in ("BUNDLE", "PROBE")}
+    script = SCRIPTS[0].parent / "bundle_pair.sh"
+    got = subprocess.run(["bash", str(script), "100"], capture_output=True, text=True,
+                         env={**base, **env}, cwd=script.parents[2])
+    assert got.returncode == 2 and "usage: BUNDLE=" in got.stderr
+    assert "setup.sh" not in got.stderr
