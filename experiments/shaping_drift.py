@@ -58,17 +58,26 @@ def read_metrics(path: Path) -> dict[tuple[int, int], dict]:
 
 
 def find_cells(root: Path) -> dict[str, dict]:
-    """{cell name: {"task": str, "methods": {method: metrics path}}} of the run directories under
-    ``root`` named ``<cell>+<method>`` (paper_tables.py's ``--work`` layout)."""
+    """{cell name: {"task", "methods": {method: metrics path}, "run_id"}} of the run directories
+    under ``root`` (paper_tables.py's ``--work`` layout): each method in its lane
+    ``<cell>+<method>``, except the one that ran first, in ``<cell>`` itself (in a run from a
+    bundle, a variant)."""
     cells: dict[str, dict] = {}
-    for d in sorted(p for p in root.rglob("*+*") if p.is_dir()):
-        cell, method = d.name.rsplit("+", 1)
-        metrics = d / SUBDIR.get(method, method) / "metrics.jsonl"
-        if not metrics.is_file():
-            continue
-        task = json.loads((d / "config.json").read_text())["task"]
-        c = cells.setdefault(cell, {"task": task, "methods": {}})
-        c["methods"][method] = metrics
+    for config in sorted(root.rglob("config.json")):
+        d = config.parent
+        if "+" in d.name:
+            cell, method = d.name.rsplit("+", 1)
+            candidates = [method]
+        else:
+            cell, candidates = d.name, [*SHAPED, REFERENCE]
+        for method in candidates:
+            metrics = d / SUBDIR.get(method, method) / "metrics.jsonl"
+            if metrics.is_file():
+                task = json.loads(config.read_text())["task"]
+                run_id = d / "paper_run_id"
+                c = cells.setdefault(cell, {"task": task, "methods": {}, "run_id": (
+                    run_id.read_text().strip() if run_id.is_file() else None)})
+                c["methods"][method] = metrics
     return cells
 
 
@@ -237,16 +246,23 @@ def analyse(roots: list[Path], *, only: list[str] | None = None, threshold: floa
     if measure not in MEASURES:
         raise ValueError(f"measure must be one of {sorted(MEASURES)}, not {measure!r}")
     rows, skipped, tasks = [], [], set()
-    for root in roots:
-        for name, cell in find_cells(root).items():
-            if only is not None and name not in only:
-                continue
-            if REFERENCE not in cell["methods"] or not set(SHAPED) & set(cell["methods"]):
-                skipped.append({"cell": name, "methods": sorted(cell["methods"])})
-                continue
-            for r in paired_rows(cell, measure):
-                rows.append({**r, "cell": name, "task": cell["task"]})
-            tasks.add(cell["task"])
+    # A run in several roots (each runs.tgz of a warm machine holds the earlier calls' runs
+    # too) counts once: the last root's copy, the latest state of its runs. Cells of the same
+    # name from other runs (paper_run_id) are kept apart.
+    cells = {(name, cell["run_id"]): cell for root in roots
+             for name, cell in find_cells(root).items()}
+    names = [name for name, _ in cells]
+    for (name, run_id), cell in cells.items():
+        if names.count(name) > 1:
+            name = f"{name}@{run_id}"
+        if only is not None and name not in only:
+            continue
+        if REFERENCE not in cell["methods"] or not set(SHAPED) & set(cell["methods"]):
+            skipped.append({"cell": name, "methods": sorted(cell["methods"])})
+            continue
+        for r in paired_rows(cell, measure):
+            rows.append({**r, "cell": name, "task": cell["task"]})
+        tasks.add(cell["task"])
     if not rows:
         raise SystemExit("shaping_drift: no cell with constraint only and a shaped variant in "
                          f"{[str(r) for r in roots]} (only={only}); give paper_tables.py run "

@@ -61,6 +61,32 @@ def test_gap_is_paired_difference_and_cells_without_reference_are_skipped(tmp_pa
     assert g["mean_drift_last_chunk"] == pytest.approx(3.0)
 
 
+def test_the_method_that_ran_first_in_the_run_directory_is_found(tmp_path):
+    """A run from a bundle runs a variant first in <cell> itself, the others in lanes."""
+    _write_cell(tmp_path, "c", "hopper", ["constraint-only", "utility"],
+                gap_fn=lambda s, c, r: (1.0, -2.0))
+    (tmp_path / "c+utility").rename(tmp_path / "c")
+    cells = drift.find_cells(tmp_path)
+    assert set(cells) == {"c"} and set(cells["c"]["methods"]) == {"constraint-only", "utility"}
+    assert cells["c"]["methods"]["utility"] == tmp_path / "c" / "improve" / "metrics.jsonl"
+    rows = drift.analyse([tmp_path], n_boot=20)["rows"]
+    assert len(rows) == 20 and all(r["gap"] == pytest.approx(-2.0) for r in rows)
+
+
+def test_a_run_in_several_roots_counts_once_and_namesakes_stay_apart(tmp_path):
+    """Each runs.tgz of a warm machine holds the earlier calls' runs again; another run of the
+    same cell name (its own paper_run_id) is another cell."""
+    roots = [tmp_path / "call1", tmp_path / "call2", tmp_path / "other"]
+    for root, run_id, gap in zip(roots, ["r-1", "r-1", "r-2"], [-1.0, -2.0, -5.0], strict=True):
+        _write_cell(root, "c", "hopper", ["constraint-only", "utility"],
+                    gap_fn=lambda s, c, r, g=gap: (1.0, g))
+        for d in root.iterdir():
+            (d / "paper_run_id").write_text(run_id)
+    rows = drift.analyse(roots, n_boot=20)["rows"]
+    assert sorted({(r["cell"], r["gap"]) for r in rows}) == [("c@r-1", -2.0), ("c@r-2", -5.0)]
+    assert len(rows) == 2 * 20
+
+
 def test_chunk_confound_is_removed_and_a_planted_relation_is_found(tmp_path):
     # cell "confound": drift and gap both grow with the chunk, independent within a chunk
     _write_cell(tmp_path, "confound", "ant", ["constraint-only", "utility", "shaping-only"],
