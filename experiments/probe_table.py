@@ -16,7 +16,7 @@ chunk's episode length and, for the shaped variants, the last chunk's mean r_the
         --runs results/gpu_h100_s53/improve_alpha/runs.tgz \\
         results/gpu_h200_s53/bundle_probes/runs_*.tgz --out results/improve_alpha/probes
 
-writes ``probes.json`` and ``probes.md`` under ``--out``.
+writes ``probes.json``, ``probes.md`` and ``probes.png`` (the seed-mean curves) under ``--out``.
 """
 
 from __future__ import annotations
@@ -82,9 +82,44 @@ def probe_rows(results: Path) -> list[dict]:
                 "mean": mean, "std": std, "vs_continued": diff["mean_diff"],
                 "vs_continued_ci": list(diff["ci"]), "continued_mean": diff["reference_mean"],
                 "curve_mean": curve.mean(axis=0).tolist(),
+                "pi_hat_mean": _pi_hat_mean(rec),
                 "env_steps": list(m["curve"]["env_steps"]),
             })
     return rows
+
+
+def _pi_hat_mean(record: dict) -> float | None:
+    """The seed mean of pi_hat's return (where the variants start), when the record has it."""
+    per_seed = (record.get("explanation_per_seed") or {}).get("pi_hat_return")
+    return float(np.mean(per_seed)) if per_seed else None
+
+
+def plot(task: str, rows: list[dict], path: Path) -> None:
+    """Seed-mean evaluation against env steps, one panel per variant, a line per option set,
+    from pi_hat's return at 0; SAC continued's final dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    fig, axes = plt.subplots(1, len(methods), figsize=(4.6 * len(methods), 3.6), squeeze=False,
+                             sharey=True, layout="constrained")
+    colours = {o: f"C{i}" for i, o in enumerate(dict.fromkeys(r["options"] for r in rows))}
+    for ax, method in zip(axes[0], methods, strict=True):
+        for r in (r for r in rows if r["method"] == method):
+            x, y = list(r["env_steps"]), list(r["curve_mean"])
+            if r["pi_hat_mean"] is not None:
+                x, y = [0, *x], [r["pi_hat_mean"], *y]
+            ax.plot(x, y, marker="o", ms=3, label=r["options"], color=colours[r["options"]])
+        for ref in sorted({r["continued_mean"] for r in rows}):
+            ax.axhline(ref, color="grey", ls="--", lw=0.9)
+        ax.set_title(f"{task}: {method_label(method)}")
+        ax.set_xlabel("env steps of the stage")
+        ax.legend(fontsize=6)
+    axes[0][0].set_ylabel("return, seed mean (dashed: SAC continued)")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def _metrics_files(sources: list[Path], tmp: Path) -> list[Path]:
@@ -187,6 +222,7 @@ def main(argv: list[str] | None = None) -> None:
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "probes.json").write_text(json.dumps({"source": str(results), "rows": rows},
                                                   indent=1))
+    plot(a.task, rows, a.out / "probes.png")
     text = render(a.task, rows)
     (a.out / "probes.md").write_text(text)
     print(text, end="")

@@ -88,6 +88,7 @@ def test_stage_metrics_come_from_the_lane_or_the_run_directory_of_a_tarball(tmp_
                                       "eval_length_last": 95.0}
     assert got["utility"]["shaping_minus_r_last"] == pytest.approx(-2.0)
     assert got["utility"]["eval_length_last"] == pytest.approx(10.0)
+    assert (out / "probes.png").stat().st_size > 1000
     md = (out / "probes.md").read_text()
     assert "| UTILITY | --theta-lr 0.0001 | GPU | 4.0 / 26.0 / 27.0 |" in md
     assert "0.7 to 0.8" in md and "-2.00" in md
