@@ -10,10 +10,24 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def load_seed_explanation(run_dir: Path, seed_index: int = 0):
-    """(saved config.json, env, seed, Explanation of that seed) of a finished run directory."""
+    """(saved config.json, env, seed, Explanation of that seed) of a finished run directory, or
+    of a bundle (``utility_jax.portable``: a ``.tgz`` file, unpacked into a temporary folder;
+    its explanations carry no Q_omega, which is NaN)."""
+    import shutil
+    import tempfile
+
     from utility_jax.envs import make_env
     from utility_jax.explain import explain_preset, load_explanation
 
+    if Path(run_dir).is_file():
+        from utility_jax.portable import import_bundle, read_bundle
+
+        tmp = Path(tempfile.mkdtemp(prefix="bundle_"))
+        try:
+            import_bundle(Path(run_dir), tmp, read_bundle(Path(run_dir))["config"])
+            return load_seed_explanation(tmp, seed_index)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     saved = json.loads((Path(run_dir) / "config.json").read_text())
     env = make_env(saved["task"], delay=saved["delay"], episode_length=saved["episode_length"])
     seed = saved.get("seed", 0) + seed_index

@@ -98,6 +98,22 @@ def test_a_run_from_the_bundle_equals_the_same_method_in_the_source_run(source):
     assert rep_c["final_returns_per_seed"] == rep_b["final_returns_per_seed"]
 
 
+def test_probes_read_a_seeds_explanation_from_a_bundle_as_from_its_run(source):
+    """experiments/run_dir_tools.py (hypergradient_snr.py and the other probes) takes a bundle
+    where it takes a run directory: the same explanation, without Q_omega."""
+    import run_dir_tools
+
+    _, src, bundle = source
+    saved_b, _, seed_b, ex_b = run_dir_tools.load_seed_explanation(bundle, 1)
+    saved_s, _, seed_s, ex_s = run_dir_tools.load_seed_explanation(src, 1)
+    assert seed_b == seed_s == 1 and saved_b["preset"] == saved_s["preset"] == "tiny"
+    got, want = (jax.tree_util.tree_leaves(portable._carried(e)) for e in (ex_b, ex_s))
+    assert len(got) == len(want) > 0
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
+    assert all(np.isnan(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(ex_b.q_params))
+
+
 def test_a_run_from_a_bundle_refuses_what_needs_the_agent_or_another_run(source, tmp_path):
     root, _, bundle = source
     base = ["--from-bundle", str(bundle), "--out", str(tmp_path), "--no-progress"]
