@@ -74,7 +74,8 @@ def snr_stats(g: np.ndarray) -> dict:
 def main() -> None:
     """Run the improvement stage of one seed and measure g_theta's SNR at several points."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("run_dir", type=Path)
+    p.add_argument("run_dir", type=Path,
+                   help="a finished run directory, or a bundle (utility_jax.portable, .tgz)")
     p.add_argument("--seed-index", type=int, default=0, help="which seed of the run (0-based)")
     p.add_argument("--points", default="0,1,3,6",
                    help="measure after these many improvement chunks (comma-separated)")
