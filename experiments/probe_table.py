@@ -25,7 +25,6 @@ import argparse
 import json
 import re
 import sys
-import tarfile
 import tempfile
 from pathlib import Path
 
@@ -33,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling scripts, when imported
 from paper_tables import PROBE_OPTIONS  # noqa: E402
-from shaping_drift import read_metrics  # noqa: E402
+from shaping_drift import read_metrics, unpack_runs  # noqa: E402
 
 from utility_jax.pipeline import method_dir, method_label  # noqa: E402
 from utility_jax.report.stats import improvement, mean_std  # noqa: E402
@@ -126,16 +125,8 @@ def _metrics_files(sources: list[Path], tmp: Path) -> list[Path]:
     """Every ``metrics.jsonl`` under the given folders and tarballs (unpacked into ``tmp``)."""
     found = []
     for i, src in enumerate(sources):
-        root = src
-        if src.is_file():
-            root = tmp / str(i)
-            root.mkdir()
-            with tarfile.open(src) as tar:
-                # only what is read: the lanes also hold links to the shared agent
-                keep = [m for m in tar.getmembers()
-                        if m.isfile() and Path(m.name).name == "metrics.jsonl"]
-                tar.extractall(root, members=keep, filter="data")
-        found.extend(sorted(root.rglob("metrics.jsonl")))
+        found.extend(sorted(unpack_runs(src, tmp / str(i), ("metrics.jsonl",)).rglob(
+            "metrics.jsonl")))
     return found
 
 

@@ -57,6 +57,18 @@ def read_metrics(path: Path) -> dict[tuple[int, int], dict]:
     return out
 
 
+def unpack_runs(src: Path, dest: Path, names: tuple[str, ...]) -> Path:
+    """The folder of runs that ``src`` is: ``src`` itself, or for a runs.tgz the folder ``dest``
+    into which its regular files named one of ``names`` are unpacked (only what is read: the
+    lanes also hold links to the shared agent, which a safe extraction refuses)."""
+    if not src.is_file():
+        return src
+    with tarfile.open(src) as tf:
+        keep = [m for m in tf.getmembers() if m.isfile() and Path(m.name).name in names]
+        tf.extractall(dest, members=keep, filter="data")
+    return dest
+
+
 def find_cells(root: Path) -> dict[str, dict]:
     """{cell name: {"task", "methods": {method: metrics path}, "run_id"}} of the run directories
     under ``root`` (paper_tables.py's ``--work`` layout): each method in its lane
@@ -298,16 +310,7 @@ def main(argv: list[str] | None = None) -> dict:
         for i, src in enumerate(args.runs):
             if not src.exists():
                 raise SystemExit(f"shaping_drift: {src} does not exist")
-            if src.is_file():
-                dest = Path(tmp) / str(i)
-                with tarfile.open(src) as tf:
-                    # only what is read: the run folders also hold links to the shared agent
-                    keep = [m for m in tf.getmembers() if m.isfile()
-                            and Path(m.name).name in ("metrics.jsonl", "config.json")]
-                    tf.extractall(dest, members=keep, filter="data")
-                roots.append(dest)
-            else:
-                roots.append(src)
+            roots.append(unpack_runs(src, Path(tmp) / str(i), ("metrics.jsonl", "config.json")))
         result = analyse(roots, only=args.only, threshold=args.threshold, n_boot=args.n_boot,
                          measure=args.drift)
     result["sources"] = [str(s) for s in args.runs]
