@@ -21,6 +21,12 @@ irl_metrics.jsonl.
 writes ``imitation_budget.json``, ``imitation_budget.md`` and ``imitation_budget.png`` (one
 panel per run: the agent's curve, pi_hat at ML-IRL's budget, the finals) under ``--out``. A
 run without the agent's curve or the explanations is named in the JSON's ``skipped``.
+
+Per seed it also says whether ML-IRL's pi_hat fell (`falls`: its stochastic return dropped below
+a quarter of its best so far, as when the walker's episodes end at once) and where r_hat's level
+on pi_hat's own samples stood (``train_reward``, the learner's mean r_hat per step, at
+iteration 40 and at the end): the per-step objective leaves that level free, and where it is
+well below zero living costs pi_hat reward (docs/explain.md, "Terminations").
 """
 
 from __future__ import annotations
@@ -48,6 +54,24 @@ def env_steps_for_updates(updates: float, num_envs: int, updates_per_step: int,
                           learning_starts: int) -> float:
     """The inverse of `agent_updates`: env steps after which a SAC has made ``updates``."""
     return learning_starts + updates * num_envs / updates_per_step
+
+
+FALL_FRACTION = 0.25
+"""A stochastic return below this fraction of the best so far is a fall, once that best is
+positive and at least half of the curve's maximum (so the noise of the first iterations, before
+pi_hat has learned anything, is not one)."""
+
+
+def falls(returns: np.ndarray) -> tuple[int | None, bool]:
+    """(the 1-based ML-IRL iteration of the first fall, None if none; whether the last return is
+    back to at least 1 - `FALL_FRACTION` of the best before that fall)."""
+    returns = np.asarray(returns, dtype=float)
+    top, best = float(returns.max(initial=0.0)), -np.inf
+    for i, x in enumerate(returns):
+        if best > 0 and best >= 0.5 * top and x < FALL_FRACTION * best:
+            return i + 1, bool(returns[-1] >= (1 - FALL_FRACTION) * best)
+        best = max(best, x)
+    return None, False
 
 
 def _jsonl(path: Path) -> list[dict]:
@@ -102,7 +126,12 @@ def run_row(run_dir: Path, records_dirs: list[Path] = ()) -> dict:
         steps, ret = curves[seed]
         stoch = np.array([r["pi_hat_return_stochastic"] for r in irl])
         tail = stoch[-10:]
+        fell, recovered = falls(stoch)
+        level = [r["train_reward"] for r in irl if "train_reward" in r]
         seeds.append({
+            "irl_fell_at": fell, "irl_recovered": recovered,
+            "r_hat_level_it40": float(level[min(39, len(level) - 1)]) if level else None,
+            "r_hat_level_last": float(level[-1]) if level else None,
             "seed": seed, "pi_hat": float(ex["metrics"]["pi_hat_return"]),
             "irl_stochastic_final": float(stoch[-1]),
             "irl_tail_slope": float(np.polyfit(np.arange(tail.size), tail, 1)[0])
@@ -132,9 +161,13 @@ def _mean_std(xs: list[float]) -> tuple[float, float]:
     return float(x.mean()), float(x.std(ddof=1)) if x.size > 1 else 0.0
 
 
+PER_SEED_ONLY = ("seed", "irl_fell_at", "irl_recovered", "r_hat_level_it40", "r_hat_level_last")
+"""Per-seed fields that `summarise` leaves out (listed per seed by `render`)."""
+
+
 def summarise(row: dict) -> dict:
     """Seed mean and sample std of each per-seed number of `run_row`."""
-    keys = [k for k in row["seeds"][0] if k != "seed"]
+    keys = [k for k in row["seeds"][0] if k not in PER_SEED_ONLY]
     return {k: _mean_std([s[k] for s in row["seeds"]]) for k in keys}
 
 
@@ -166,6 +199,18 @@ def render(rows: list[dict]) -> str:
                 f"({m['irl_plus_improve_env_steps'][0]:,.0f}) | "
                 f"{f(m, 'constraint_only_final')} | {f(m, 'sac_continued_final')} | "
                 f"{f(m, 'agent_final')} |")
+    lines += ["", "| run | seed | agent final | pi_hat | ML-IRL's last stochastic return | "
+              "fell at iteration (back by the end?) | r_hat on pi_hat's samples, iteration 40 / "
+              "last |", "|---" * 7 + "|"]
+    for r in rows:
+        for s in r["seeds"]:
+            fell = ("—" if s["irl_fell_at"] is None else
+                    f"{s['irl_fell_at']} ({'yes' if s['irl_recovered'] else 'no'})")
+            lvl = ("—" if s["r_hat_level_it40"] is None else
+                   f"{s['r_hat_level_it40']:.2f} / {s['r_hat_level_last']:.2f}")
+            lines.append(f"| {r['run']} | {s['seed']} | {s['agent_final']:.1f} | "
+                         f"{s['pi_hat']:.1f} | {s['irl_stochastic_final']:.1f} | {fell} | "
+                         f"{lvl} |")
     return "\n".join(lines) + "\n"
 
 

@@ -38,17 +38,22 @@ VARIANTS = {
     "alpha03": {"alpha": 0.3},
     "alpha01": {"alpha": 0.1},
     "bc1000_alpha03": {"bc_steps": 1000, "alpha": 0.3},
+    # The likelihood's per-episode objective (IRLConfig.objective, session 54), which sees
+    # r_hat's level where episodes terminate.
+    "episode": {"objective": "episode"},
+    "episode_it120": {"objective": "episode", "iterations": 120},
 }
 """name -> overrides of IRLConfig (``iterations`` = SAC chunks of ML-IRL; ``alpha``: a fixed SAC
 temperature, i.e. ``init_alpha = alpha`` and ``alpha_lr = 0``; ``alpha_learned``: the learned
-temperature of the old default, from 0.1 with ``alpha_lr = 1e-3``). ``base`` is the default at
-the results file's ``commit``: the learned temperature before d59b5d3, alpha = 1 from it on."""
+temperature of the old default, from 0.1 with ``alpha_lr = 1e-3``; ``objective``: IRLConfig's).
+``base`` is the default at the results file's ``commit``: the learned temperature before
+d59b5d3, alpha = 1 from it on."""
 
 
 def irl_config(base, v: dict):
     """``base`` (an IRLConfig) with the overrides of variant ``v``."""
     cfg = base.with_iterations(v["iterations"]) if "iterations" in v else base
-    for k in ("bc_steps", "reward_steps"):
+    for k in ("bc_steps", "reward_steps", "objective"):
         if k in v:
             cfg = dataclasses.replace(cfg, **{k: v[k]})
     return cfg
@@ -120,6 +125,8 @@ def main(argv=None) -> dict:
         m["iterations"] = irl.num_iterations
         m["irl_env_steps"] = int(cfg.sac.total_env_steps)
         m["bc_steps"], m["reward_steps"] = cfg.bc_steps, cfg.reward_steps
+        m["objective"] = cfg.objective
+        m["pi_hat_alive_fraction_last"] = float(curve["pi_hat_alive_fraction"][-1])
         m["objective_last"] = float(curve["irl_objective"][-1])
         m["alpha_final"] = float(jax.numpy.exp(st.sac.params.log_alpha))
         res["variants"][name] = m

@@ -50,7 +50,8 @@ import numpy as np
 
 PAPER_OUT = Path("results/paper")
 """Where the paper tables' records are kept (``--out``'s default): runs at the defaults only."""
-PROBE_OPTIONS = ("theta_lr", "critic_warmup_updates", "improve_init_alpha", "irl_iterations")
+PROBE_OPTIONS = ("theta_lr", "critic_warmup_updates", "improve_init_alpha", "irl_iterations",
+                 "irl_objective")
 """`utility_jax.run` options that a record keeps (None: the default). A record with one set is a
 probe's, for a results folder of its own: `merge` refuses it into `PAPER_OUT`."""
 
@@ -280,9 +281,9 @@ def _run_method(task: str, setting: str, method: str, seeds: int, out: Path, pre
         "run": run_id, "device": rep.get("device"),
         "seeds": len(per_seed[rep["agent_label"]]),
         "preset": cfg["preset"],
-        # --theta-lr, --critic-warmup-updates, --improve-init-alpha, --irl-iterations of the
-        # run (None: the default); such runs go to results folders of their own
-        # (experiments/device/theta_lr.sh, ..., irl_budget.sh), not to the paper tables.
+        # --theta-lr, --critic-warmup-updates, --improve-init-alpha, --irl-iterations,
+        # --irl-objective of the run (None: the default); such runs go to results folders of
+        # their own (experiments/device/theta_lr.sh, ..., irl_budget.sh), not to the paper tables.
         **{k: cfg.get(k) for k in PROBE_OPTIONS},
         "wall_s": time.perf_counter() - t, "agent_algo": rep["agent_algo"],
         "agent": per_seed[rep["agent_label"]],

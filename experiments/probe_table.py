@@ -3,14 +3,14 @@
 A probe folder (``paper_tables.py --out results/PROBE``, e.g. ``results/improve_alpha``) holds
 several runs of the same variants on one agent, with different improvement options
 (``paper_tables.PROBE_OPTIONS``: ``--theta-lr``, ``--critic-warmup-updates``,
-``--improve-init-alpha``, ``--irl-iterations``), some of them started from the agent's bundle
-(their records' ``agent_run`` names the run whose agent they share). ``tables.md`` there shows
-only the latest record of each method; this script lists them all: per record, the per-seed
-finals, mean ± sample std, the paired difference from SAC continued on the same agent (its
-bootstrap 95% CI resamples seeds), and the seed-mean evaluation after each chunk. With
-``--runs`` (the device calls' ``runs*.tgz``, or unpacked folders) it adds, from each run's
-``metrics.jsonl``, the inner temperature and policy entropy after the first chunk, the last
-chunk's episode length and, for the shaped variants, the last chunk's mean r_theta - r.
+``--improve-init-alpha``, ``--irl-iterations``, ``--irl-objective``), some of them started from the
+agent's bundle (their records' ``agent_run`` names the run whose agent they share). ``tables.md``
+there shows only the latest record of each method; this script lists them all: per record, the
+per-seed finals, mean ± sample std, the paired difference from SAC continued on the same agent (its
+bootstrap 95% CI resamples seeds), and the seed-mean evaluation after each chunk. With ``--runs``
+(the device calls' ``runs*.tgz``, or unpacked folders) it adds, from each run's ``metrics.jsonl``,
+the inner temperature and policy entropy after the first chunk, the last chunk's episode length
+and, for the shaped variants, the last chunk's mean r_theta - r.
 
     python experiments/probe_table.py results/improve_alpha --task hopper \\
         --runs results/gpu_h100_s53/improve_alpha/runs.tgz \\

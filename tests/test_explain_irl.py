@@ -17,6 +17,7 @@ from utility_jax.explain.irl import (
     IRLHParams,
     RewardNet,
     RewardParams,
+    alive_fraction,
     apply_reward,
     fit_reward_scale,
     reward_objective,
@@ -108,6 +109,123 @@ def test_ml_irl_gradient_is_the_log_likelihood_gradient_on_a_one_step_task():
             eps = 1e-5
             fd = (loglik(vec + eps * u) - loglik(vec - eps * u)) / (2 * eps)
             np.testing.assert_allclose(float(g @ u), float(fd), rtol=1e-5, atol=1e-8)
+
+
+def test_episode_objective_is_the_log_likelihood_gradient_where_episodes_terminate():
+    # Two steps at most, alpha = 1, deterministic dynamics: in s0 an action a < 0 ends the episode
+    # (absorbing, zero reward), a >= 0 leads to s1 and one more action b. The soft-optimal policy
+    # gives a trajectory the probability exp(sum_t r_hat) / Z, Z = int_a exp(r_hat(s0, a)
+    # + [a >= 0] V(s1)) with V(s1) = log int_b exp(r_hat(s1, b)), so grad log-likelihood of D is
+    # E_D[sum_t grad r_hat] - E_pi[sum_t grad r_hat]: the "episode" objective times T = 2. The
+    # per-step means ("step") miss it where the two sides' episodes differ in length.
+    with jax.enable_x64(True):
+        net = RewardNet((16,), clip=10.0)
+        s0, s1 = jnp.array([1.0, 0.0]), jnp.array([0.0, 1.0])
+        grid = jnp.linspace(-1.0, 1.0, 4001)[:, None]
+        da = 2.0 / (grid.shape[0] - 1)
+        trap = jnp.ones(grid.shape[0]).at[0].set(0.5).at[-1].set(0.5) * da
+        # D: three demonstrations, one of which falls at once (its second step is invalid).
+        a_d, b_d = jnp.array([0.4, -0.3, 0.7]), jnp.array([0.1, 0.0, -0.5])
+        d_obs = jnp.concatenate([jnp.repeat(s0[None], 3, 0), jnp.repeat(s1[None], 3, 0)])
+        d_act = jnp.concatenate([a_d, b_d])[:, None]
+        d_w = jnp.concatenate([jnp.ones(3), (a_d >= 0).astype(jnp.float64)])
+        g0, g1 = jnp.repeat(s0[None], grid.shape[0], 0), jnp.repeat(s1[None], grid.shape[0], 0)
+        params = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64) * 2.0,
+                                        net.init(jax.random.PRNGKey(0), d_obs, d_act))
+        rp = RewardParams(params, jnp.zeros(2), jnp.ones(2))
+        vec, unflat = _flat(params)
+        go = (grid[:, 0] >= 0).astype(jnp.float64)
+
+        def r(v, obs, act):
+            return apply_reward(net, rp._replace(net=unflat(v)), obs, act)
+
+        @jax.jit
+        def loglik(v):
+            v1 = jnp.log(jnp.sum(trap * jnp.exp(r(v, g1, grid))))
+            log_z = jnp.log(jnp.sum(trap * jnp.exp(r(v, g0, grid) + go * v1)))
+            return jnp.sum(d_w * r(v, d_obs, d_act)) / 3 - log_z
+
+        # pi_hat's state-action distribution as quadrature weights: a in s0 (mass 1), then b in
+        # s1 with the probability of reaching it.
+        v1 = jnp.log(jnp.sum(trap * jnp.exp(r(vec, g1, grid))))
+        pa = trap * jnp.exp(r(vec, g0, grid) + go * v1)
+        pa = pa / pa.sum()
+        pb = trap * jnp.exp(r(vec, g1, grid) - v1) * jnp.sum(pa * go)
+        p_obs, p_act = jnp.concatenate([g0, g1]), jnp.concatenate([grid, grid])
+        p_w = jax.lax.stop_gradient(jnp.concatenate([pa, pb]))
+        # pi_hat's episodes are longer than D's: (1 + P(a >= 0)) / 2 against 5 / 6 of T.
+        assert float((1 + jnp.sum(pa * go)) / 2) - 5 / 6 > 0.1
+
+        def objective(v, norms):
+            return reward_objective(net, rp._replace(net=unflat(v)), d_obs, d_act, d_w, p_obs,
+                                    p_act, p_w, *norms)
+
+        T = 2.0
+        g_ep = jax.jit(jax.grad(lambda v: T * objective(v, (3 * T, 1 * T))))(vec)
+        g_step = jax.jit(jax.grad(lambda v: objective(v, (None, None))))(vec)
+        for i in range(4):
+            u = jax.random.normal(jax.random.PRNGKey(i), vec.shape)
+            eps = 1e-6  # exp(r_hat) is steep here: 1e-5 leaves a 1e-5 relative error
+            fd = (loglik(vec + eps * u) - loglik(vec - eps * u)) / (2 * eps)
+            np.testing.assert_allclose(float(g_ep @ u), float(fd), rtol=1e-6, atol=1e-8)
+            assert abs(float(g_step @ u) * T - float(fd)) > 1e-3 * (1 + abs(float(fd)))
+
+
+class _ConstantNet:
+    """A reward 'network' whose output is r(s, a) = obs[0] + c: the objective's response to r's
+    level."""
+
+    def apply(self, c, z, action):
+        return z[..., 0] + c
+
+
+def test_episode_objective_gives_a_constant_the_difference_of_the_episode_lengths():
+    """Adding c to r_hat moves the per-step objective by nothing and the per-episode one by c
+    times (D's mean episode length - pi_hat's) / T; for buffer rows pi_hat's length comes from
+    ``alive_fraction``: the mean last finished episode of the envs that have finished one."""
+    net = _ConstantNet()
+    d_obs, d_w = jnp.arange(8.0)[:, None], jnp.array([1, 1, 1, 1, 1, 1, 0, 0], jnp.float32)
+    p_obs, p_w = jnp.arange(6.0)[:, None] - 2.0, jnp.ones(6)
+    rp = RewardParams(0.0, jnp.zeros(1), jnp.ones(1))
+    act = jnp.zeros((8, 1))
+    # D: 2 episodes of T = 4 slots, 6 valid steps; pi: 6 buffer rows whose episodes last 2 steps.
+    env_state = type("S", (), {"info": {"episodes_done": jnp.array([0, 3, 1]),
+                                        "last_length": jnp.array([0, 2, 2])}})()
+    alive = alive_fraction(env_state, 4)
+    np.testing.assert_allclose(float(alive), 0.5)
+    norms = (2 * 4.0, float(jnp.sum(p_w)) / alive)
+
+    def J(c, *n):
+        return float(reward_objective(net, rp._replace(net=c), d_obs, act, d_w, p_obs,
+                                      act[:6], p_w, *n))
+
+    np.testing.assert_allclose(J(1.5) - J(0.0), 0.0, atol=1e-6)
+    np.testing.assert_allclose(J(1.5, *norms) - J(0.0, *norms), 1.5 * (6 / 8 - 0.5), rtol=1e-6)
+    none = type("S", (), {"info": {"episodes_done": jnp.zeros(3, jnp.int32),
+                                   "last_length": jnp.zeros(3, jnp.int32)}})()
+    assert float(alive_fraction(none, 4)) == 1.0  # no episode finished yet
+
+
+def test_episode_objective_equals_the_step_one_without_terminations():
+    """On point_mass (no termination) both normalisations take the same reward step, bit for
+    bit, from the buffer and from rollouts; an unknown one is refused."""
+    env = make_env("point_mass", delay=5, episode_length=10)
+    pol = lambda o, k: jnp.clip(o[:, 2:] / 0.2, -1.0, 1.0)
+    demos = jax.jit(lambda k: collect_demos(env, pol, k, 4))(jax.random.PRNGKey(0))
+    assert float(jnp.min(demos.valid)) == 1.0
+    hp = IRLHParams(reward_lr=1e-2)
+    for mode in ("buffer", "rollouts"):
+        got = {}
+        for objective in ("step", "episode"):
+            irl = _tiny_irl(env, policy_samples=mode, objective=objective)
+            st = jax.jit(irl.init)(jax.random.PRNGKey(1), demos, hp)
+            st, m = jax.jit(irl.iteration)(st, demos, hp)
+            got[objective] = jax.tree_util.tree_leaves(st.reward_params)
+            assert float(m["pi_hat_alive_fraction"]) == 1.0 == float(m["demo_alive_fraction"])
+        for a, b in zip(got["step"], got["episode"], strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="objective must be 'step' or 'episode'"):
+        _tiny_irl(env, objective="trajectory").cfg.validate()
 
 
 def test_rescaling_rules():

@@ -91,3 +91,22 @@ def test_an_archive_reads_as_its_folder_and_incomplete_runs_are_named(tmp_path):
     assert (tmp_path / "out1" / "imitation_budget.png").stat().st_size > 10_000
     with pytest.raises(SystemExit, match="does not exist"):
         ib.main([str(tmp_path / "none.tgz"), "--out", str(tmp_path / "x")])
+
+
+def test_a_fall_is_a_drop_below_a_quarter_of_the_best_once_pi_hat_has_learned(tmp_path):
+    """`falls`: the first iteration whose stochastic return is below a quarter of the best so
+    far, counted once that best is at least half of the curve's maximum (the first iterations'
+    noise around 0 is not a fall), and whether the curve is back to 3/4 of that best at the end;
+    a negative curve (halfcheetah's) never falls. The run's rows carry it and r_hat's level."""
+    assert ib.falls(np.array([3.0, -30.0, 50.0, 100.0, 104.0, 20.0, -3.0, -3.0])) == (6, False)
+    assert ib.falls(np.array([3.0, -30.0, 100.0, 20.0, 90.0])) == (4, True)
+    assert ib.falls(np.array([3.0, -30.0, 50.0, 100.0, 80.0])) == (None, False)
+    assert ib.falls(np.array([-30.0, -20.0, -28.0])) == (None, False)
+    run = _write_run(tmp_path)
+    irl = run / "explain" / "seed3" / "irl_metrics.jsonl"
+    irl.write_text("\n".join(json.dumps({"pi_hat_return_stochastic": x, "train_reward": -k})
+                             for k, x in enumerate([5.0, 80.0, 1.0])) + "\n")
+    s3, s4 = ib.run_row(run)["seeds"]
+    assert (s3["irl_fell_at"], s3["irl_recovered"], s3["r_hat_level_last"]) == (3, False, -2.0)
+    assert s3["r_hat_level_it40"] == -2.0  # fewer than 40 iterations: the last
+    assert s4["irl_fell_at"] is None and s4["r_hat_level_last"] is None  # no train_reward

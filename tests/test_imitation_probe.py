@@ -19,11 +19,12 @@ def test_rerun_skips_the_variants_its_file_holds_and_adds_the_others(tmp_path, c
     args = ["--agent-run", str(d), "--preset", "tiny", "--num-demos", "2", "--out", str(out)]
     first = probe.main(args + ["--variants", "base"])
     assert list(first["variants"]) == ["base"]
-    second = probe.main(args + ["--variants", "base", "rs5"])
+    second = probe.main(args + ["--variants", "base", "episode"])
     assert "base: already in" in capsys.readouterr().out
-    assert list(second["variants"]) == ["base", "rs5"]
+    assert list(second["variants"]) == ["base", "episode"]
     assert second["variants"]["base"] == first["variants"]["base"]  # kept, not recomputed
-    assert json.loads(out.read_text())["variants"].keys() == {"base", "rs5"}
+    assert [second["variants"][v]["objective"] for v in ("base", "episode")] == ["step", "episode"]
+    assert json.loads(out.read_text())["variants"].keys() == {"base", "episode"}
     # A file of another probe (here: other demonstrations) is not taken over.
     other = json.loads(out.read_text())
     out.write_text(json.dumps({**other, "num_demos": 3}))

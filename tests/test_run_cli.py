@@ -212,21 +212,30 @@ def test_improve_init_alpha_is_validated_recorded_and_reaches_the_hyperparameter
     assert all(jax.tree_util.tree_leaves(same))
 
 
-def test_irl_iterations_sets_ml_irls_budget_and_a_resume_cannot_change_it(tmp_path):
+def test_irl_iterations_and_objective_set_ml_irl_and_a_resume_cannot_change_them(tmp_path):
     """--irl-iterations N: the explanation runs N ML-IRL iterations (tiny preset: 3 by default,
-    each 4 envs x 10 vector steps after 32 warm-up steps), config.json keeps N, and a resume
-    that gives another N is refused (the explanations were made with this one)."""
+    each 4 envs x 10 vector steps after 32 warm-up steps); --irl-objective episode is the
+    explanation's IRLConfig.objective; config.json keeps both, and a resume that gives another
+    value is refused (the explanations were made with these)."""
     with pytest.raises(SystemExit, match="--irl-iterations must be >= 1"):
         run.main(PIPE + ["--out", str(tmp_path), "--name", "bad", "--irl-iterations", "0"])
+    with pytest.raises(SystemExit):
+        run.main(PIPE + ["--out", str(tmp_path), "--name", "bad", "--irl-objective", "sum"])
     assert not (tmp_path / "bad").exists()
     d = run.main(PIPE + ["--out", str(tmp_path), "--name", "it2", "--methods", "constraint-only",
-                         "--irl-iterations", "2"])
-    assert json.loads((d / "config.json").read_text())["irl_iterations"] == 2
-    ex = json.loads((d / "explain" / "seed0" / "explanation.json").read_text())["metrics"]
+                         "--irl-iterations", "2", "--irl-objective", "episode"])
+    cfg = json.loads((d / "config.json").read_text())
+    assert cfg["irl_iterations"] == 2 and cfg["irl_objective"] == "episode"
+    ex = json.loads((d / "explain" / "seed0" / "explanation.json").read_text())
+    assert ex["config"]["explain"]["irl"]["objective"] == "episode"
+    ex = ex["metrics"]
     assert ex["irl_iterations"] == 2 and ex["irl_env_steps"] == 32 + 2 * 4 * 10
-    assert len((d / "explain" / "seed0" / "irl_metrics.jsonl").read_text().splitlines()) == 2
+    rows = (d / "explain" / "seed0" / "irl_metrics.jsonl").read_text().splitlines()
+    assert len(rows) == 2 and "pi_hat_alive_fraction" in json.loads(rows[0])
     with pytest.raises(RunDirError, match="irl_iterations=2, not 3"):
         run.main(["--resume", str(d), "--no-progress", "--irl-iterations", "3"])
+    with pytest.raises(RunDirError, match="irl_objective='episode', not 'step'"):
+        run.main(["--resume", str(d), "--no-progress", "--irl-objective", "step"])
 
 
 @pytest.mark.slow

@@ -153,6 +153,9 @@ class PipelineConfig:
     (None: SACHParams's default, 1.0)."""
     irl_iterations: int | None = None
     """ML-IRL iterations of the explanation stage (None: the explanation preset's)."""
+    irl_objective: str | None = None
+    """Normalisation of ML-IRL's reward objective, ``"step"`` or ``"episode"``
+    (`IRLConfig.objective`; None: the explanation preset's, ``"step"``)."""
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -238,6 +241,9 @@ def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: in
     ecfg = dataclasses.replace(explain_preset(cfg.explain_preset), progress=progress)
     if cfg.irl_iterations is not None:
         ecfg = dataclasses.replace(ecfg, irl=ecfg.irl.with_iterations(cfg.irl_iterations))
+    if cfg.irl_objective is not None:
+        ecfg = dataclasses.replace(ecfg, irl=dataclasses.replace(ecfg.irl,
+                                                                 objective=cfg.irl_objective))
     outs = [run_dir / "explain" / f"seed{seed + i}" for i in range(seeds)]
     explanations: list = [None] * seeds
     for i, out in enumerate(outs):

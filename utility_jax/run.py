@@ -113,6 +113,12 @@ class RunArgs:
     the inner SAC's steps_per_chunk vector steps (3,200 env steps and 200 updates for gpu), so
     this is pi_hat's RL budget (docs/explain.md, "Budget"). Kept by --resume and a run from a
     bundle (the explanation was made with it)."""
+    irl_objective: Optional[Literal["step", "episode"]] = None
+    """Normalisation of ML-IRL's reward objective (default "step": per-step means, the ML-IRL
+    reference code's; "episode": per-episode sums over T, the likelihood's gradient where episodes
+    terminate, which keeps r_hat's level from making pi_hat fall; docs/explain.md,
+    "Terminations"). Kept by --resume and a run from a bundle (the explanation was made with
+    it)."""
     agent_only: bool = False
     """Run only the agent and evaluate stages. A resumed --agent-only run stays one unless
     --no-agent-only is given, which goes on to the explanation and improvement stages."""
@@ -148,7 +154,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
         "agent_algo": args.agent_algo, "improve_chunks": args.improve_chunks,
         "budget_fraction": args.budget_fraction, "budget_reference": args.budget_reference,
         "demo_policy": args.demo_policy, "agent_only": args.agent_only,
-        "irl_iterations": args.irl_iterations,
+        "irl_iterations": args.irl_iterations, "irl_objective": args.irl_objective,
         **{k: getattr(args, k) for k in IMPROVE_OPTIONS},
         "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
@@ -165,7 +171,7 @@ def _check_resume(run_dir: Path, args: RunArgs) -> dict:
         raise RunDirError(f"{run_dir} is not a run directory (no config.json): pass the folder "
                           "that an earlier `python -m utility_jax.run` created")
     saved = json.loads(cfg_path.read_text())
-    for field in ("task", "delay", "episode_length", "irl_iterations"):
+    for field in ("task", "delay", "episode_length", "irl_iterations", "irl_objective"):
         if field in args._explicit and saved.get(field) != getattr(args, field):
             raise RunDirError(
                 f"{run_dir} is a run of {field}={saved.get(field)!r}, not "
@@ -175,7 +181,7 @@ def _check_resume(run_dir: Path, args: RunArgs) -> dict:
 
 
 BUNDLE_FIELDS = ("task", "delay", "episode_length", "seeds", "seed", "agent_algo", "preset",
-                 "demo_policy", "irl_iterations")
+                 "demo_policy", "irl_iterations", "irl_objective")
 """The RunArgs fields a run from a bundle takes from the bundle's run (they made its agent and
 explanations); the improvement's options (methods, budget, chunks, IMPROVE_OPTIONS) are its own."""
 AGENT_OVERRIDES = ("total_env_steps", "num_envs", "grad_updates_per_step", "steps_per_chunk")
@@ -269,7 +275,8 @@ def main(argv: list[str] | None = None) -> Path:
     elif args.resume is not None:
         saved = _check_resume(Path(args.resume), args)
         for field in ("task", "delay", "episode_length", "seeds", "seed", "budget_fraction",
-                      "budget_reference", "improve_chunks", "irl_iterations", *IMPROVE_OPTIONS):
+                      "budget_reference", "improve_chunks", "irl_iterations", "irl_objective",
+                      *IMPROVE_OPTIONS):
             if field in saved:
                 setattr(args, field, saved[field])
         # Run directories from before --demo-policy demonstrated the stochastic policy.
@@ -456,7 +463,8 @@ def main(argv: list[str] | None = None) -> Path:
                           agent_algo=args.agent_algo, method_preset=preset,
                           demo_policy=args.demo_policy, theta_lr=args.theta_lr,
                           improve_init_alpha=args.improve_init_alpha,
-                          irl_iterations=args.irl_iterations)
+                          irl_iterations=args.irl_iterations,
+                          irl_objective=args.irl_objective)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,
                           progress=args.progress, checkpoint_every=args.checkpoint_every,
                           mesh=mesh)

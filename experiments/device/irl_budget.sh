@@ -12,8 +12,12 @@
 # (the run directory /tmp/pw/NAME is resumed, ML-IRL from its state saved once a minute).
 # The records go to /tmp/irl_out, not to the paper tables: merge them with
 # `python experiments/paper_tables.py --merge /work/.device/N/paper --out results/irl_budget`.
-# Usage: bash experiments/device/irl_budget.sh SECONDS [NAME]
+# OBJECTIVE=episode adds `--irl-objective episode` (ML-IRL's per-episode objective, session 54:
+# docs/explain.md, "Terminations") and "_episode" to the run's name.
+# Usage: [TASK=walker2d] [ITERS=120] [OBJECTIVE=episode] bash experiments/device/irl_budget.sh \
+#        SECONDS [NAME]
 export TASK=${TASK:-walker2d} SEEDS=${SEEDS:-5} JOBS=${JOBS:-3} PAPER_OUT=/tmp/irl_out
-export EXTRA="--irl-iterations ${ITERS:-120}"
+export EXTRA="--irl-iterations ${ITERS:-120}${OBJECTIVE:+ --irl-objective $OBJECTIVE}"
 bash experiments/device/paper_cell.sh irl_budget "${1:-560}" \
-    "${2:-delayed_${TASK}_s${SEEDS}_irl${ITERS:-120}}" sac utility constraint-only
+    "${2:-delayed_${TASK}_s${SEEDS}_irl${ITERS:-120}${OBJECTIVE:+_$OBJECTIVE}}" \
+    sac utility constraint-only

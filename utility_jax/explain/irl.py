@@ -19,8 +19,22 @@ state-action distribution. Like Zeng et al., the algorithm alternates, warm-star
      extra compiled env-step program; or (``"rollouts"``) ``policy_episodes`` fresh stochastic
      episodes of T steps from the initial-state distribution;
   3. ``reward_steps`` Adam-with-weight-decay (``optax.adamw``) steps ascending
-     J(theta) = mean_D r_hat - mean_{pi_hat} r_hat (per-step means over the valid steps, as in the
-     ML-IRL reference code).
+     J(theta) = mean_D r_hat - mean_{pi_hat} r_hat (``objective="step"``, the default: per-step
+     means over the valid steps, as in the ML-IRL reference code), or its per-episode form
+     (``objective="episode"``, below).
+
+**Terminations.** On a task that terminates (a fallen hopper, walker or ant) the per-step means
+leave r_hat's level free: adding a constant to r_hat changes neither mean difference, yet it
+decides whether pi_hat, which maximises the sum of r_hat up to its termination (the terminal
+state is absorbing with zero reward, as in SAC's targets), prefers to live or to fall. The
+likelihood of D itself is not blind to it: with episodes of at most T steps its gradient is
+E_D[sum_t grad r_hat] - E_{pi_hat}[sum_t grad r_hat], sums over each episode's steps, so a
+constant's gradient is the difference of the two expected lengths. ``objective="episode"``
+ascends that gradient divided by T: each side's sum of r_hat over its valid steps is divided by
+its number of episodes times T, not by its number of valid steps (for the learner's buffer rows,
+whose episodes run across the window, by the rows' number times T over pi_hat's mean episode
+length, the renewal-reward identity; the length is the mean of the envs' last finished
+episodes). Without terminations the two forms are equal.
 
 The reward network's output is clipped smoothly: r_hat = clip * tanh(raw / clip), so
 |r_hat| < ``reward_clip`` and the gradient never vanishes abruptly. Its inputs are normalised with
@@ -85,6 +99,10 @@ class RewardScale(NamedTuple):
     shift: jax.Array
 
 
+OBJECTIVES = ("step", "episode")
+"""The normalisations of ML-IRL's reward objective (``IRLConfig.objective``)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class IRLConfig:
     """Static configuration of ML-IRL (sizes; changing one recompiles)."""
@@ -121,6 +139,10 @@ class IRLConfig:
     """Pairs of D per behaviour-cloning step."""
     rescale: str = "step"
     """Rescaling rule of r_hat onto r's scale: ``"step"`` or ``"return"`` (module docstring)."""
+    objective: str = "step"
+    """Normalisation of the reward objective: ``"step"`` (per-step means of r_hat on D and on
+    pi_hat's samples, the ML-IRL reference code's) or ``"episode"`` (per-episode sums over T,
+    the likelihood's gradient where episodes terminate; module docstring, "Terminations")."""
 
     def with_iterations(self, n: int) -> "IRLConfig":
         """This config with ``n`` ML-IRL iterations (SAC chunks after the same random warm-up)."""
@@ -133,6 +155,8 @@ class IRLConfig:
         self.sac.validate()
         if self.rescale not in ("step", "return"):
             raise ValueError(f"rescale must be 'step' or 'return', got {self.rescale!r}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be 'step' or 'episode', got {self.objective!r}")
         if self.policy_samples not in ("auto", "buffer", "rollouts"):
             raise ValueError("policy_samples must be 'auto', 'buffer' or 'rollouts', got "
                              f"{self.policy_samples!r}")
@@ -189,15 +213,28 @@ def obs_stats(obs: jax.Array, weights: jax.Array) -> tuple[jax.Array, jax.Array]
 
 
 def reward_objective(net: RewardNet, reward_params: RewardParams, demo_obs, demo_action,
-                     demo_weight, pol_obs, pol_action, pol_weight) -> jax.Array:
-    """ML-IRL's reward objective J = E_D[r_hat] - E_pi[r_hat], each a weighted mean over its batch
-    (weights: validity masks, or importance weights); ascending it follows grad log-likelihood."""
-    def mean_reward(obs, action, w):
+                     demo_weight, pol_obs, pol_action, pol_weight, demo_norm=None,
+                     pol_norm=None) -> jax.Array:
+    """ML-IRL's reward objective J = E_D[r_hat] - E_pi[r_hat], each side the weighted sum of
+    r_hat over its batch (weights: validity masks, or importance weights) divided by its
+    ``*_norm`` (None: the sum of its weights, a weighted mean; `IRLConfig.objective`
+    ``"episode"``: episodes times T); ascending it follows grad log-likelihood."""
+    def mean_reward(obs, action, w, norm):
         r = apply_reward(net, reward_params, obs, action)
-        return jnp.sum(w * r) / jnp.maximum(jnp.sum(w), 1e-12)
+        return jnp.sum(w * r) / jnp.maximum(jnp.sum(w) if norm is None else norm, 1e-12)
 
-    return (mean_reward(demo_obs, demo_action, demo_weight)
-            - mean_reward(pol_obs, pol_action, pol_weight))
+    return (mean_reward(demo_obs, demo_action, demo_weight, demo_norm)
+            - mean_reward(pol_obs, pol_action, pol_weight, pol_norm))
+
+
+def alive_fraction(env_state: Any, length: int) -> jax.Array:
+    """pi_hat's mean episode length over ``length`` (in (0, 1]), from the learner's batched env
+    state: the mean ``info["last_length"]`` of the envs that have finished an episode (1.0 before
+    any has)."""
+    done = env_state.info["episodes_done"] > 0
+    n = jnp.sum(done)
+    mean_len = jnp.sum(jnp.where(done, env_state.info["last_length"], 0)) / jnp.maximum(n, 1)
+    return jnp.where(n > 0, jnp.clip(mean_len / length, 1.0 / length, 1.0), 1.0)
 
 
 def apply_reward(net: RewardNet, reward_params: RewardParams, obs, action) -> jax.Array:
@@ -302,11 +339,14 @@ class MLIRL:
             ts = ts._replace(params=ts.params._replace(actor=actor))
         return IRLState(ts, rp, opt, k_run, jnp.zeros((), jnp.int32))
 
-    def reward_step(self, st: IRLState, demos: Demos, pol, hp: IRLHParams):
-        """``reward_steps`` adamw steps ascending mean_D r_hat - mean_pi r_hat.
+    def reward_step(self, st: IRLState, demos: Demos, pol, hp: IRLHParams, pol_alive=None):
+        """``reward_steps`` adamw steps ascending mean_D r_hat - mean_pi r_hat (or its
+        per-episode form, `IRLConfig.objective`).
 
         ``pol``: pi_hat's samples, a ``Demos`` or a tuple ``(obs [n, O], action [n, A], weight
-        [n])``. Returns (state, J, gradient norm) of the first step."""
+        [n])`` of rows whose episodes run across the batch; ``pol_alive``: for such rows, pi_hat's
+        mean episode length over T (`alive_fraction`; None: 1). Returns (state, J, gradient norm)
+        of the first step."""
         m, T = demos.num_trajectories, demos.length
         d_obs, d_act = demos.obs.reshape(m * T, -1), demos.action.reshape(m * T, -1)
         d_w = demos.valid.reshape(m * T)
@@ -314,8 +354,13 @@ class MLIRL:
             n, Tp = pol.num_trajectories, pol.length
             p_obs, p_act = pol.obs.reshape(n * Tp, -1), pol.action.reshape(n * Tp, -1)
             p_w = pol.valid.reshape(n * Tp)
+            p_norm = float(n * Tp)
         else:
             p_obs, p_act, p_w = pol
+            p_norm = jnp.sum(p_w) / (1.0 if pol_alive is None else pol_alive)
+        d_norm = float(m * T)
+        if self.cfg.objective == "step":
+            d_norm = p_norm = None
         net = self.net
         opt = _reward_opt(hp)
 
@@ -323,7 +368,7 @@ class MLIRL:
             net_params, opt_state = carry
             def loss(p):
                 return -reward_objective(net, st.reward_params._replace(net=p), d_obs, d_act,
-                                         d_w, p_obs, p_act, p_w)
+                                         d_w, p_obs, p_act, p_w, d_norm, p_norm)
             val, g = jax.value_and_grad(loss)(net_params)
             upd, opt_state = opt.update(g, opt_state, net_params)
             return (optax.apply_updates(net_params, upd), opt_state), (-val, optax.global_norm(g))
@@ -357,8 +402,10 @@ class MLIRL:
         last T vector steps of the learner, or fresh rollouts), reward step(s)."""
         ts, m = self.sac.train_steps(st.sac, hp.sac, st.reward_params)
         key, k_roll = jax.random.split(st.key)
+        alive = None
         if self.samples_mode(demos.length) == "buffer":
             pol = self.policy_samples(ts, demos.length)
+            alive = alive_metric = alive_fraction(ts.env_state, demos.length)
             stochastic_return = m["train_return"]
         else:
             actor = ts.params.actor
@@ -366,13 +413,17 @@ class MLIRL:
             pol = collect_demos(self.env, lambda o, k: pf(actor, o, k), k_roll,
                                 self.cfg.policy_episodes, demos.length, keep_states=False)
             stochastic_return = jnp.mean(pol.returns())
+            alive_metric = jnp.mean(pol.valid)
         st = st._replace(sac=ts, key=key)
-        st, J, gnorm = self.reward_step(st, demos, pol, hp)
+        st, J, gnorm = self.reward_step(st, demos, pol, hp, alive)
         metrics = dict(m)
         metrics.update(
             irl_objective=J,
             reward_grad_norm=gnorm,
             pi_hat_return_stochastic=stochastic_return,
+            # pi_hat's mean episode length over T (the demonstrations': demo_alive_fraction).
+            pi_hat_alive_fraction=alive_metric,
+            demo_alive_fraction=jnp.mean(demos.valid),
             env_steps=ts.env_steps,
             iteration=st.iteration + 1,
         )
