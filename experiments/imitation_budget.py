@@ -23,10 +23,11 @@ panel per run: the agent's curve, pi_hat at ML-IRL's budget, the finals) under `
 run without the agent's curve or the explanations is named in the JSON's ``skipped``.
 
 Per seed it also says whether ML-IRL's pi_hat fell (`falls`: its stochastic return dropped below
-a quarter of its best so far, as when the walker's episodes end at once) and where r_hat's level
-on pi_hat's own samples stood (``train_reward``, the learner's mean r_hat per step, at
-iteration 40 and at the end): the per-step objective leaves that level free, and where it is
-well below zero living costs pi_hat reward (docs/explain.md, "Terminations").
+a quarter of its best so far, as when the walker's episodes end at once) and the level of the
+r_hat that pi_hat's learner trained on (``train_reward``: the mean r_hat per step of its SAC
+batches, drawn from its replay buffer) at iteration 40 and at the end: the per-step objective
+leaves that level free, and where it is well below zero living costs pi_hat reward
+(docs/explain.md, "Terminations").
 """
 
 from __future__ import annotations
@@ -200,7 +201,7 @@ def render(rows: list[dict]) -> str:
                 f"{f(m, 'constraint_only_final')} | {f(m, 'sac_continued_final')} | "
                 f"{f(m, 'agent_final')} |")
     lines += ["", "| run | seed | agent final | pi_hat | ML-IRL's last stochastic return | "
-              "fell at iteration (back by the end?) | r_hat on pi_hat's samples, iteration 40 / "
+              "fell at iteration (back by the end?) | r_hat the learner trained on, iteration 40 / "
               "last |", "|---" * 7 + "|"]
     for r in rows:
         for s in r["seeds"]:
