@@ -201,8 +201,8 @@ def render(rows: list[dict]) -> str:
                 f"{f(m, 'constraint_only_final')} | {f(m, 'sac_continued_final')} | "
                 f"{f(m, 'agent_final')} |")
     lines += ["", "| run | seed | agent final | pi_hat | ML-IRL's last stochastic return | "
-              "fell at iteration (back by the end?) | r_hat the learner trained on, iteration 40 / "
-              "last |", "|---" * 7 + "|"]
+              "fell at iteration (back by the end?) | r_hat the learner trained on, "
+              "iteration 40 / last |", "|---" * 7 + "|"]
     for r in rows:
         for s in r["seeds"]:
             fell = ("—" if s["irl_fell_at"] is None else
