@@ -127,6 +127,9 @@ def test_a_run_from_a_bundle_refuses_what_needs_the_agent_or_another_run(source,
         run.main(base + ["--task", "hopper", "--methods", "utility"])
     with pytest.raises(SystemExit, match="seeds=2, not 3"):
         run.main(base + ["--seeds", "3", "--methods", "utility"])
+    # The explanations were made with ML-IRL's default objective: another one is refused.
+    with pytest.raises(SystemExit, match=r"irl_objective=None \(the default\), not 'episode'"):
+        run.main(base + ["--irl-objective", "episode", "--methods", "utility"])
     with pytest.raises(SystemExit, match="--total-env-steps changes the agent"):
         run.main(base + ["--total-env-steps", "999", "--methods", "utility"])
     with pytest.raises(SystemExit, match="give one of them"):
