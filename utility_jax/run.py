@@ -163,6 +163,11 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
     }
 
 
+def _shown(value) -> str:
+    """A saved option's value for an error message (None is the default)."""
+    return f"{value!r}" + (" (the default)" if value is None else "")
+
+
 def _check_resume(run_dir: Path, args: RunArgs) -> dict:
     from utility_jax.errors import RunDirError
 
@@ -173,10 +178,8 @@ def _check_resume(run_dir: Path, args: RunArgs) -> dict:
     saved = json.loads(cfg_path.read_text())
     for field in ("task", "delay", "episode_length", "irl_iterations", "irl_objective"):
         if field in args._explicit and saved.get(field) != getattr(args, field):
-            shown = f"{saved.get(field)!r}" + (" (the default)" if saved.get(field) is None
-                                               else "")
             raise RunDirError(
-                f"{run_dir} is a run of {field}={shown}, not "
+                f"{run_dir} is a run of {field}={_shown(saved.get(field))}, not "
                 f"{getattr(args, field)!r}: drop --{field.replace('_', '-')} to resume it, or "
                 "start a new run")
     return saved
@@ -219,8 +222,7 @@ def _adopt_bundle_config(args: RunArgs, saved: dict) -> None:
     for field in BUNDLE_FIELDS:
         value = saved.get(field, defaults.get(field))
         if field in args._explicit and getattr(args, field) != value:
-            shown = f"{value!r}" + (" (the default)" if value is None else "")
-            raise SystemExit(f"the bundle's run has {field}={shown}, not "
+            raise SystemExit(f"the bundle's run has {field}={_shown(value)}, not "
                              f"{getattr(args, field)!r}: drop --{field.replace('_', '-')} (a run "
                              "from a bundle keeps the agent and explanations it was made with)")
         setattr(args, field, value)

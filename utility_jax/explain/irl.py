@@ -354,13 +354,13 @@ class MLIRL:
             n, Tp = pol.num_trajectories, pol.length
             p_obs, p_act = pol.obs.reshape(n * Tp, -1), pol.action.reshape(n * Tp, -1)
             p_w = pol.valid.reshape(n * Tp)
-            p_norm = float(n * Tp)
         else:
             p_obs, p_act, p_w = pol
-            p_norm = jnp.sum(p_w) / (1.0 if pol_alive is None else pol_alive)
-        d_norm = float(m * T)
-        if self.cfg.objective == "step":
-            d_norm = p_norm = None
+        d_norm = p_norm = None  # "step": weighted means
+        if self.cfg.objective == "episode":
+            d_norm = float(m * T)
+            p_norm = (float(pol.num_trajectories * pol.length) if isinstance(pol, Demos)
+                      else jnp.sum(p_w) / (1.0 if pol_alive is None else pol_alive))
         net = self.net
         opt = _reward_opt(hp)
 
