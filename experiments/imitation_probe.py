@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
 
 VARIANTS = {
     "base": {},
@@ -50,6 +51,14 @@ temperature of the old default, from 0.1 with ``alpha_lr = 1e-3``; ``objective``
 d59b5d3, alpha = 1 from it on."""
 
 
+CURVE_KEYS = ("pi_hat_return_stochastic", "pi_hat_alive_fraction", "demo_alive_fraction",
+              "train_reward", "irl_objective")
+"""ML-IRL's per-iteration metrics kept in each variant's ``curve``: the learner's stochastic
+return, its and the demonstrations' alive fractions, the mean r_hat of its SAC batches (the
+level it trains on) and the likelihood objective; ``fell_at`` / ``recovered`` are
+``imitation_budget.falls`` of the first."""
+
+
 def irl_config(base, v: dict):
     """``base`` (an IRLConfig) with the overrides of variant ``v``."""
     cfg = base.with_iterations(v["iterations"]) if "iterations" in v else base
@@ -76,8 +85,10 @@ def main(argv=None) -> dict:
         raise SystemExit(f"unknown variant(s) {unknown}; choose from {', '.join(VARIANTS)}")
 
     import sys
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    here = Path(__file__).resolve().parent
+    sys.path[:0] = [str(here.parent / "benchmarks"), str(here)]
     from explain_throughput import load_agent_run
+    from imitation_budget import falls
 
     from utility_jax.envs import make_env
     from utility_jax.explain import explain_preset
@@ -129,6 +140,9 @@ def main(argv=None) -> dict:
         m["pi_hat_alive_fraction_last"] = float(curve["pi_hat_alive_fraction"][-1])
         m["objective_last"] = float(curve["irl_objective"][-1])
         m["alpha_final"] = float(jax.numpy.exp(st.sac.params.log_alpha))
+        m["curve"] = {k: [float(x) for x in jax.device_get(curve[k])]
+                      for k in CURVE_KEYS if k in curve}
+        m["fell_at"], m["recovered"] = falls(np.asarray(m["curve"]["pi_hat_return_stochastic"]))
         res["variants"][name] = m
         print(f"[imitation] {name}: pi_hat {m['pi_hat_return']:.2f} (agent {m['agent_return']:.2f}),"
               f" log-lik {m['log_likelihood']:.2f} (uniform {m['log_likelihood_uniform']:.2f}),"

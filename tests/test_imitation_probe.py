@@ -24,6 +24,12 @@ def test_rerun_skips_the_variants_its_file_holds_and_adds_the_others(tmp_path, c
     assert list(second["variants"]) == ["base", "episode"]
     assert second["variants"]["base"] == first["variants"]["base"]  # kept, not recomputed
     assert [second["variants"][v]["objective"] for v in ("base", "episode")] == ["step", "episode"]
+    # Each variant keeps ML-IRL's per-iteration curve, one value per iteration, and its falls.
+    for v in second["variants"].values():
+        its = v["iterations"]
+        assert {k: len(c) for k, c in v["curve"].items()} == dict.fromkeys(probe.CURVE_KEYS, its)
+        assert v["curve"]["pi_hat_alive_fraction"][-1] == v["pi_hat_alive_fraction_last"]
+        assert v["fell_at"] is None or 1 <= v["fell_at"] <= its
     assert json.loads(out.read_text())["variants"].keys() == {"base", "episode"}
     # A file of another probe (here: other demonstrations) is not taken over.
     other = json.loads(out.read_text())
