@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from experiment_scripts import load_experiment
 
 from utility_jax import run
@@ -30,9 +31,23 @@ def test_rerun_skips_the_variants_its_file_holds_and_adds_the_others(tmp_path, c
         assert {k: len(c) for k, c in v["curve"].items()} == dict.fromkeys(probe.CURVE_KEYS, its)
         assert v["curve"]["pi_hat_alive_fraction"][-1] == v["pi_hat_alive_fraction_last"]
         assert v["fell_at"] is None or 1 <= v["fell_at"] <= its
+    # imitation_curves.py puts them side by side: one row per variant, a table and a figure.
+    rows = load_experiment("imitation_curves").main([str(out), "--out", str(tmp_path / "c")])
+    assert [r["variant"] for r in rows] == ["base", "episode"]
+    base_level = second["variants"]["base"]["curve"]["train_reward"]
+    assert rows[0]["level_min"] == min(base_level) and rows[0]["level_last"] == base_level[-1]
+    assert (tmp_path / "c" / "curves.png").stat().st_size > 0
+    assert "| episode | episode |" in (tmp_path / "c" / "curves.md").read_text()
     assert json.loads(out.read_text())["variants"].keys() == {"base", "episode"}
     # A file of another probe (here: other demonstrations) is not taken over.
     other = json.loads(out.read_text())
     out.write_text(json.dumps({**other, "num_demos": 3}))
     third = probe.main(args + ["--variants", "base"])
     assert list(third["variants"]) == ["base"]
+
+
+def test_curves_refuse_a_file_without_curves(tmp_path):
+    curves = load_experiment("imitation_curves")
+    old = {"task": "hopper", "variants": {"base": {"pi_hat_return": 1.0}}}  # before session 55
+    with pytest.raises(ValueError, match="no variant in this file has ML-IRL's curve"):
+        curves.summary_rows(old)

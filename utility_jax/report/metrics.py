@@ -58,13 +58,18 @@ def truncate_jsonl(path: Path, keep: Callable[[dict], bool] | None = None) -> No
     Path(path).write_text("".join(json.dumps(r) + "\n" for r in recs))
 
 
-def git_commit() -> str:
-    """The short commit hash of the working tree (``"unknown"`` outside a git checkout), for the
-    provenance of results files."""
+def git_commit(cwd: str | Path | None = None) -> str:
+    """The short commit hash of the checkout at ``cwd`` (default: the current directory), with
+    ``+dirty`` when its tracked files differ from that commit (``"unknown"`` outside a git
+    checkout), for the provenance of results files. The device machine runs a copy of the
+    working tree whose HEAD can be older than the code it holds: there the suffix says so."""
     import subprocess
 
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True, cwd=cwd).stdout.strip()
+        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--"], capture_output=True,
+                               cwd=cwd).returncode == 1
     except Exception:  # noqa: BLE001 - no git, or not a checkout
         return "unknown"
+    return head + ("+dirty" if dirty else "")
