@@ -127,9 +127,12 @@ def test_a_run_from_a_bundle_refuses_what_needs_the_agent_or_another_run(source,
         run.main(base + ["--task", "hopper", "--methods", "utility"])
     with pytest.raises(SystemExit, match="seeds=2, not 3"):
         run.main(base + ["--seeds", "3", "--methods", "utility"])
-    # The explanations were made with ML-IRL's default objective: another one is refused.
-    with pytest.raises(SystemExit, match=r"irl_objective=None \(the default\), not 'episode'"):
-        run.main(base + ["--irl-objective", "episode", "--methods", "utility"])
+    # Another ML-IRL option needs the agent's actors: a bundle from before session 55 has none.
+    old = _without_actors(bundle, tmp_path / "old.tgz")
+    with pytest.raises(SystemExit, match=r"irl_objective=None \(the default\), not 'episode' "
+                                         "and its bundle has no agent actors"):
+        run.main(["--from-bundle", str(old), "--out", str(tmp_path), "--no-progress",
+                  "--irl-objective", "episode", "--methods", "utility"])
     with pytest.raises(SystemExit, match="--total-env-steps changes the agent"):
         run.main(base + ["--total-env-steps", "999", "--methods", "utility"])
     with pytest.raises(SystemExit, match="give one of them"):
@@ -149,6 +152,53 @@ def test_a_run_from_a_bundle_refuses_what_needs_the_agent_or_another_run(source,
     with pytest.raises(SystemExit, match="layout 99"):
         run.main(["--from-bundle", str(other), "--out", str(tmp_path)])
     assert not any(tmp_path.glob("*/config.json"))  # no run was started by any of them
+
+
+def _without_actors(bundle: Path, dest: Path) -> Path:
+    """A copy of ``bundle`` as exported before session 55: no agent actors."""
+    with tarfile.open(bundle) as src, tarfile.open(dest, "w:gz") as out:
+        for m in src.getmembers():
+            if m.name == portable.ACTORS:
+                continue
+            data = src.extractfile(m).read() if m.isfile() else None
+            if m.name == "bundle.json":
+                meta = json.loads(data)
+                del meta["agent_actors"]
+                data = json.dumps(meta).encode()
+                m.size = len(data)
+            out.addfile(m, io.BytesIO(data) if data is not None else None)
+    return dest
+
+
+def test_a_run_from_the_bundle_with_other_irl_options_explains_the_agent_again(source):
+    """With the actors it carries, a run from the bundle given another ML-IRL budget explains
+    the agent again, and equals a run that trained the same agent with that budget."""
+    root, src, bundle = source
+    assert portable.read_bundle(bundle)["agent_actors"]
+    with tarfile.open(bundle) as tar:
+        assert portable.ACTORS in tar.getnames()
+    tail = ["--irl-iterations", "2", "--methods", "constraint-only", "--no-progress"]
+    new = run.main(["--from-bundle", str(bundle), "--out", str(root), "--name", "fb_it2", *tail])
+    assert not (new / "agent" / "checkpoints").exists()  # the agent was not trained again
+    cfg = json.loads((new / "config.json").read_text())
+    assert cfg["irl_iterations"] == 2 and cfg["from_bundle"]["explained_again"]
+    direct = run.main(PIPE + ["--seeds", "2", "--out", str(root), "--name", "direct_it2", *tail])
+    env = make_env("point_mass", delay=5, episode_length=10)
+    for seed in (0, 1):
+        a, b, c = (load_explanation(d / "explain" / f"seed{seed}", env, explain_preset("tiny"))
+                   for d in (src, new, direct))
+        assert b.metrics["irl_iterations"] == c.metrics["irl_iterations"] == 2
+        assert a.metrics["irl_iterations"] == 3  # the bundle's own: the tiny preset's
+        for y, z in zip(jax.tree_util.tree_leaves(portable._carried(b)),
+                        jax.tree_util.tree_leaves(portable._carried(c)), strict=True):
+            np.testing.assert_array_equal(np.asarray(y), np.asarray(z))
+    assert _final_state(new, "constraint-only")[1].keys() == _final_state(
+        direct, "constraint-only")[1].keys()
+    for k, v in _final_state(new, "constraint-only")[1].items():
+        np.testing.assert_array_equal(v, _final_state(direct, "constraint-only")[1][k])
+    # Its bundle carries the actors it was given, so a probe of it can explain again too.
+    again = portable.export_bundle(new, root / "fb_it2.tgz")
+    assert portable.read_bundle(again)["agent_actors"]
 
 
 def test_export_refuses_a_run_without_its_explanation_or_agent(source, tmp_path):

@@ -231,7 +231,9 @@ def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: in
                  progress: bool, log) -> list:
     """The explanation of every seed's agent (loaded when already on disk). The agent is a black
     box: only its policy's actions (``cfg.demo_policy``) on the demonstrations are used. ``ts``
-    None (a run from a bundle, no agent state): every explanation must be on disk."""
+    None (a run from a bundle, no agent state): a missing explanation is made again from the
+    agent's actors that the bundle carried (``portable.ACTORS``), and must be on disk where it
+    carried none."""
     from utility_jax.agents.algos import actor_params, policy_fn
     from utility_jax.explain import explain_preset, load_explanation, run_explanation_batched
 
@@ -253,16 +255,22 @@ def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: in
         except Exception:  # noqa: BLE001 - missing or partial: explain it again below
             pass
     todo = [i for i in range(seeds) if explanations[i] is None]
-    if todo and ts is None:
+    actors = None
+    if todo and ts is not None:
+        actors = jax.vmap(lambda t: actor_params(agent, t))(ts)
+    elif todo:  # a run from a bundle: the agent's actors, where its bundle carried them
+        from utility_jax.portable import load_actors
+
+        actors = load_actors(run_dir, agent, seed, seeds)
+    if todo and actors is None:
         from utility_jax.errors import RunDirError
 
         raise RunDirError(f"the explanation of seed(s) {[seed + i for i in todo]} under "
                           f"{run_dir}/explain is missing or unreadable, and this run has no agent "
-                          "state to explain again (it was started from a bundle): start a new "
-                          "run from the bundle")
+                          "state or actors to explain again with (it was started from a bundle "
+                          "exported before session 55): start a new run from the bundle")
     if todo:
         act = policy_fn(agent, deterministic=cfg.demo_policy == "deterministic")
-        actors = jax.vmap(lambda t: actor_params(agent, t))(ts)
         log(f"[utility_jax] explain seed(s) {[seed + i for i in todo]} (vmapped): demonstrations "
             f"({cfg.demo_policy} agent policy), ML-IRL, Monte-Carlo Q, misleading pairs, cost")
         sel = actors if len(todo) == seeds else jax.tree_util.tree_map(

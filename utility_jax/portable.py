@@ -10,7 +10,11 @@ and the run's config, about 0.3 MB per seed for the MJX tasks. ``python -m utili
 explanation stages are not run, and only the methods that start from pi_hat can be (utility,
 shaping-only, constraint-only, shaping-no-diff). Q_omega is not carried: it is needed only inside
 the explanation stage (for the misleading levels, already in the bundle), and an imported
-explanation's Q_omega is NaN, so that a use of it cannot pass unseen.
+explanation's Q_omega is NaN, so that a use of it cannot pass unseen. From session 55 on a bundle
+also carries the agent's final actors (``ACTORS``, the policy the explanation treats as a black
+box): a run from it given other ML-IRL options (``--irl-objective``, ``--irl-iterations``,
+``--demo-policy``) explains the agent again with them, with the same demonstration keys as the
+bundle's run, instead of importing the explanations; the agent stage is still not run.
 
     python -m utility_jax.portable export RUN_DIR BUNDLE.tgz [--records RESULTS_DIR]
     python -m utility_jax.portable show BUNDLE.tgz
@@ -43,6 +47,12 @@ FROM_PI_HAT = ("utility", "shaping-only", "constraint-only", "shaping-no-diff")
 builds its cost from the agent's critic, and the others continue the agent's state)."""
 AGENT_FILES = ("metrics.jsonl", "evaluation.json")
 """The agent's records that a bundle carries (agent/...)."""
+ACTORS = "agent/actors.npz"
+"""The agent's final actor parameters, every seed's stacked (from session 55's export on; a run
+from a bundle keeps them at the same path): what its black-box policy needs, so that a run
+from the bundle can explain the agent again with other ML-IRL options (``--irl-objective``,
+``--irl-iterations``, ``--demo-policy``) without training it. About 0.3 MB per seed for the
+MJX tasks' 256 x 256 actors."""
 
 
 class BundleError(ValueError):
@@ -79,6 +89,72 @@ def _add_bytes(tar: tarfile.TarFile, name: str, data: bytes) -> None:
     info = tarfile.TarInfo(name)
     info.size, info.mtime, info.mode = len(data), int(time.time()), 0o644
     tar.addfile(info, io.BytesIO(data))
+
+
+def _npz(leaves: list) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **{f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(leaves)})
+    return buf.getvalue()
+
+
+def _leaves_fitting(raw: bytes, template: Any, what: str) -> Any:
+    """The pytree of ``template``'s structure from the npz bytes ``raw``; BundleError (``what``
+    names the part) when the arrays' number, shapes or dtypes differ from the template's."""
+    import jax
+    import jax.numpy as jnp
+
+    with np.load(io.BytesIO(raw), allow_pickle=False) as z:
+        got = [z[k] for k in sorted(z.files)]
+    want, treedef = jax.tree_util.tree_flatten(template)
+    if len(got) != len(want) or any(g.shape != w.shape or g.dtype != w.dtype
+                                    for g, w in zip(got, want, strict=False)):
+        raise BundleError(f"{what} does not fit this code's networks (its shapes differ): "
+                          "export the bundle again with this code")
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(g) for g in got])
+
+
+def _agent_of(cfg: dict, env) -> Any:
+    from utility_jax.agents.algos import make_agent, saved_agent_config
+
+    algo = cfg.get("agent_algo", "sac")
+    return make_agent(algo, env, saved_agent_config(algo, cfg))
+
+
+def final_actors(run_dir: Path, cfg: dict, env) -> Any:
+    """The stacked actor parameters of the finished agent of run ``run_dir`` (config ``cfg``),
+    from its last checkpoint, or for a run from a bundle those it keeps at ``ACTORS``; None when
+    it has neither (its checkpoints deleted, or its bundle carried none)."""
+    import jax
+
+    from utility_jax.agents.algos import actor_params, default_hparams
+    from utility_jax.agents.runner import seed_keys
+    from utility_jax.agents.train import sweep_hparams
+    from utility_jax.checkpoint import latest_checkpoint, read_meta, restore_checkpoint
+    from utility_jax.sharding import placed_like
+
+    agent = _agent_of(cfg, env)
+    seed, seeds = int(cfg.get("seed", 0)), int(cfg["seeds"])
+    latest = latest_checkpoint(Path(run_dir) / "agent" / "checkpoints")
+    if latest is None or int(read_meta(latest)["chunks_done"]) != agent.cfg.num_chunks:
+        return load_actors(run_dir, agent, seed, seeds)
+    keys, hps = seed_keys(seed, seeds), sweep_hparams(default_hparams(agent), seeds)
+    # Placed on the default device, so that a checkpoint saved on several reads here too.
+    ts = restore_checkpoint(latest, placed_like(jax.eval_shape(jax.vmap(agent.init), keys, hps),
+                                                None))
+    return jax.vmap(lambda t: actor_params(agent, t))(ts)
+
+
+def load_actors(run_dir: Path, agent: Any, seed: int, seeds: int) -> Any:
+    """The stacked actors of ``agent`` (seeds ``seed`` .. ``seed + seeds - 1``) that a run from
+    a bundle keeps at ``run_dir / ACTORS``, or None when it has none (its bundle was exported
+    before session 55). BundleError when they do not fit ``agent``'s networks."""
+    from utility_jax.agents.algos import stacked_actor_template
+
+    path = Path(run_dir) / ACTORS
+    if not path.is_file():
+        return None
+    return _leaves_fitting(path.read_bytes(), stacked_actor_template(agent, seed, seeds),
+                           f"the agent's actors in {path}")
 
 
 def export_bundle(run_dir: Path, dest: Path, records_dir: Path | None = None) -> Path:
@@ -124,12 +200,19 @@ def export_bundle(run_dir: Path, dest: Path, records_dir: Path | None = None) ->
                 raise RunDirError(f"seed {seed} of {run_dir} has no saved explanation ({e}): "
                                   "run a UTILITY method in it first (`python -m utility_jax.run "
                                   f"--resume {run_dir} --methods constraint-only`)") from e
-            leaves = jax.tree_util.tree_leaves(_carried(ex))
-            buf = io.BytesIO()
-            np.savez(buf, **{f"leaf_{i:04d}": np.asarray(x) for i, x in enumerate(leaves)})
-            _add_bytes(tar, f"explain/seed{seed}/carried.npz", buf.getvalue())
+            _add_bytes(tar, f"explain/seed{seed}/carried.npz",
+                       _npz(jax.tree_util.tree_leaves(_carried(ex))))
             tar.add(d / "explanation.json", arcname=f"explain/seed{seed}/explanation.json")
             meta["explanation_metrics"][str(seed)] = ex.metrics
+        try:
+            actors = final_actors(run_dir, cfg, env)
+        except Exception as e:  # noqa: BLE001 - an extra: the bundle is of use without it
+            print(f"[portable] the agent's actors are left out of {dest} ({type(e).__name__}: "
+                  f"{e}): runs from it cannot explain the agent again", file=sys.stderr)
+            actors = None
+        if actors is not None:
+            _add_bytes(tar, ACTORS, _npz(jax.tree_util.tree_leaves(actors)))
+        meta["agent_actors"] = actors is not None
         if records_dir is not None and run_id is not None:
             meta["records"] = run_records(records_dir, run_id)
         _add_bytes(tar, "bundle.json", json.dumps(meta, indent=1).encode())
@@ -158,19 +241,22 @@ def read_bundle(path: Path) -> dict:
     return meta
 
 
-def import_bundle(path: Path, run_dir: Path, config: dict) -> dict:
+def import_bundle(path: Path, run_dir: Path, config: dict, explanations: bool = True) -> dict:
     """Unpack the bundle at ``path`` into the new run directory ``run_dir``: each seed's
     explanation under explain/seed<i>/ (its carried arrays restored into the explanation's full
-    layout, Q_omega NaN, so that ``load_explanation`` reads it), then ``config`` as config.json,
-    then the agent's records under agent/ (evaluation.json last: it marks the agent stage done,
-    and every other file is in place by then). Returns the bundle's bundle.json.
+    layout, Q_omega NaN, so that ``load_explanation`` reads it; skipped with ``explanations``
+    False, for a run that explains the agent again), the agent's actors at ``ACTORS`` when the
+    bundle has them, then ``config`` as config.json, then the agent's records under agent/
+    (evaluation.json last: it marks the agent stage done, and every other file is in place by
+    then). Returns the bundle's bundle.json.
 
-    Raises BundleError when the bundle is unreadable or its arrays do not fit its own config
-    (exported by code with other network sizes)."""
+    Raises BundleError when the bundle is unreadable, its arrays do not fit its own config
+    (exported by code with other network sizes), or ``explanations`` is False and it has no
+    actors."""
     import dataclasses
 
-    import jax
     import jax.numpy as jnp
+    from jax import tree_util
 
     from utility_jax.envs import make_env
     from utility_jax.explain import explain_preset
@@ -179,11 +265,14 @@ def import_bundle(path: Path, run_dir: Path, config: dict) -> dict:
     meta = read_bundle(path)
     cfg = meta["config"]
     run_dir = Path(run_dir)
+    if not explanations and not meta.get("agent_actors"):
+        raise BundleError(f"{path} has no agent actors (exported before session 55), so its "
+                          "agent cannot be explained again: export the run again")
     env = make_env(cfg["task"], delay=cfg["delay"], episode_length=cfg["episode_length"])
     ecfg = explain_preset(cfg["preset"])
     try:
         with tarfile.open(path, "r:gz") as tar:
-            for seed, d in _seed_dirs(run_dir, cfg):
+            for seed, d in _seed_dirs(run_dir, cfg) if explanations else ():
                 d.mkdir(parents=True, exist_ok=True)
                 (d / "explanation.json").write_bytes(
                     tar.extractfile(f"explain/seed{seed}/explanation.json").read())
@@ -191,23 +280,21 @@ def import_bundle(path: Path, run_dir: Path, config: dict) -> dict:
                 scfg = ecfg if members in (None, ecfg.mc.q_ensemble) else dataclasses.replace(
                     ecfg, mc=dataclasses.replace(ecfg.mc, q_ensemble=members))
                 tmpl = explanation_template(env, scfg)
-                raw = tar.extractfile(f"explain/seed{seed}/carried.npz").read()
-                with np.load(io.BytesIO(raw), allow_pickle=False) as z:
-                    got = [z[k] for k in sorted(z.files)]
-                want, treedef = jax.tree_util.tree_flatten(_carried(tmpl))
-                if len(got) != len(want) or any(g.shape != w.shape or g.dtype != w.dtype
-                                                for g, w in zip(got, want, strict=False)):
-                    raise BundleError(
-                        f"seed {seed}'s explanation in {path} does not fit the {cfg['task']} "
-                        f"{cfg['preset']} preset of this code (its shapes differ): export the "
-                        "bundle again with this code")
-                parts = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(g) for g in got])
-                nan_q = jax.tree_util.tree_map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype),
-                                               tmpl.q_params)
+                parts = _leaves_fitting(
+                    tar.extractfile(f"explain/seed{seed}/carried.npz").read(), _carried(tmpl),
+                    f"seed {seed}'s explanation in {path} ({cfg['task']}, {cfg['preset']} "
+                    "preset)")
+                nan_q = tree_util.tree_map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype),
+                                           tmpl.q_params)
                 save_explanation(d, tmpl.replace(**parts, q_params=nan_q,
                                                  metrics=meta["explanation_metrics"][str(seed)]))
-            (run_dir / "config.json").write_text(json.dumps(config, indent=1))
             (run_dir / "agent").mkdir(parents=True, exist_ok=True)
+            if meta.get("agent_actors"):
+                (run_dir / ACTORS).write_bytes(tar.extractfile(ACTORS).read())
+                # They fit this code's agent (BundleError if not).
+                load_actors(run_dir, _agent_of(cfg, env), int(cfg.get("seed", 0)),
+                            int(cfg["seeds"]))
+            (run_dir / "config.json").write_text(json.dumps(config, indent=1))
             for f in AGENT_FILES:
                 (run_dir / "agent" / f).write_bytes(tar.extractfile(f"agent/{f}").read())
     except BundleError:
@@ -239,7 +326,8 @@ def main(argv: list[str] | None = None) -> None:
             meta = read_bundle(out)
             print(f"[portable] wrote {out} ({out.stat().st_size / 1e6:.2f} MB): "
                   f"{meta['config']['task']}, {meta['config']['seeds']} seed(s), "
-                  f"{len(meta['records'])} record(s) of run {meta['paper_run_id']}")
+                  f"{len(meta['records'])} record(s) of run {meta['paper_run_id']}"
+                  + ("" if meta["agent_actors"] else "; no agent actors (no final checkpoint)"))
         else:
             meta = read_bundle(args.bundle)
             c = meta["config"]
@@ -248,6 +336,7 @@ def main(argv: list[str] | None = None) -> None:
                                 "episode_length": c["episode_length"], "preset": c["preset"],
                                 "seeds": c["seeds"], "seed": c.get("seed", 0),
                                 "agent_algo": c.get("agent_algo", "sac"),
+                                "agent_actors": bool(meta.get("agent_actors")),
                                 "records": [sorted(r["methods"]) for r in meta["records"]]},
                              indent=1))
     except (BundleError, RunDirError) as err:

@@ -189,17 +189,11 @@ BUNDLE_FIELDS = ("task", "delay", "episode_length", "seeds", "seed", "agent_algo
                  "demo_policy", "irl_iterations", "irl_objective")
 """The RunArgs fields a run from a bundle takes from the bundle's run (they made its agent and
 explanations); the improvement's options (methods, budget, chunks, IMPROVE_OPTIONS) are its own."""
+EXPLAIN_FIELDS = ("demo_policy", "irl_iterations", "irl_objective")
+"""The `BUNDLE_FIELDS` that only the explanation uses: given with another value, a run from a
+bundle that carries the agent's actors explains the agent again with them."""
 AGENT_OVERRIDES = ("total_env_steps", "num_envs", "grad_updates_per_step", "steps_per_chunk")
 """The RunArgs fields that change the agent's budget (not given with --from-bundle)."""
-
-
-def _saved_agent_config(algo: str, saved: dict):
-    """The agent's config of a run's config.json (or a bundle's copy of it), JSON lists back to
-    the tuples of the config dataclass."""
-    from utility_jax.agents.algos import ALGORITHMS
-
-    agent = {k: tuple(v) if isinstance(v, list) else v for k, v in saved["agent"].items()}
-    return ALGORITHMS[algo].config(**agent)
 
 
 def _read_bundle_or_exit(path: Path) -> dict:
@@ -211,21 +205,35 @@ def _read_bundle_or_exit(path: Path) -> dict:
         raise SystemExit(str(e)) from None
 
 
-def _adopt_bundle_config(args: RunArgs, saved: dict) -> None:
-    """Set the `BUNDLE_FIELDS` of ``args`` from the bundle's config; SystemExit when one given
-    on the command line differs, or an agent budget option is given."""
+def _adopt_bundle_config(args: RunArgs, meta: dict) -> bool:
+    """Set the `BUNDLE_FIELDS` of ``args`` from the config of the bundle whose bundle.json is
+    ``meta``; SystemExit when one given on the command line differs, or an agent budget option
+    is given. Where the bundle carries the agent's actors (``portable.ACTORS``), the
+    `EXPLAIN_FIELDS` given keep their values; returns whether one of them differs from the
+    bundle's, i.e. whether the run explains the agent again instead of importing the
+    explanations."""
     given = [k for k in AGENT_OVERRIDES if k in args._explicit]
     if given:
         raise SystemExit(f"--{given[0].replace('_', '-')} changes the agent, which a run from a "
                          "bundle does not train: drop it")
+    saved, has_actors = meta["config"], bool(meta.get("agent_actors"))
     defaults = {"seed": 0, "agent_algo": "sac", "demo_policy": "stochastic"}
+    explain_again = False
     for field in BUNDLE_FIELDS:
         value = saved.get(field, defaults.get(field))
         if field in args._explicit and getattr(args, field) != value:
+            if field in EXPLAIN_FIELDS and has_actors:
+                explain_again = True
+                continue
+            why = (" and its bundle has no agent actors to explain again with (exported before "
+                   "session 55: export the run again, or start a new cell)"
+                   if field in EXPLAIN_FIELDS else "")
             raise SystemExit(f"the bundle's run has {field}={_shown(value)}, not "
-                             f"{getattr(args, field)!r}: drop --{field.replace('_', '-')} (a run "
-                             "from a bundle keeps the agent and explanations it was made with)")
+                             f"{getattr(args, field)!r}{why}: drop --{field.replace('_', '-')} "
+                             "(a run from a bundle keeps the agent and explanations it was made "
+                             "with)")
         setattr(args, field, value)
+    return explain_again
 
 
 def _read_evaluation(path: Path) -> dict | None:
@@ -255,7 +263,13 @@ def main(argv: list[str] | None = None) -> Path:
 
     import jax
 
-    from utility_jax.agents.algos import actor_params, make_agent, run_agent, zero_action_actor
+    from utility_jax.agents.algos import (
+        actor_params,
+        make_agent,
+        run_agent,
+        saved_agent_config,
+        zero_action_actor,
+    )
     from utility_jax.envs import make_env
     from utility_jax.errors import RunDirError
     from utility_jax.pipeline import check_methods
@@ -269,9 +283,9 @@ def main(argv: list[str] | None = None) -> Path:
             raise SystemExit("--from-bundle starts a new run and --resume continues one: give "
                              "one of them (a run started from a bundle resumes with --resume)")
         bundle = (Path(args.from_bundle), _read_bundle_or_exit(Path(args.from_bundle)))
-        _adopt_bundle_config(args, bundle[1]["config"])
+        explain_again = _adopt_bundle_config(args, bundle[1])
         preset = bundle[1]["config"]["preset"]
-        cfg = _saved_agent_config(args.agent_algo, bundle[1]["config"])
+        cfg = saved_agent_config(args.agent_algo, bundle[1]["config"])
         run_dir = args.out / (args.name or f"{args.task}-{preset}-bundle-"
                                            f"{time.strftime('%Y%m%d-%H%M%S')}")
         if (run_dir / "config.json").exists():
@@ -295,7 +309,7 @@ def main(argv: list[str] | None = None) -> Path:
         if saved.get("from_bundle"):
             bundle = (Path(saved["from_bundle"]["file"]), saved["from_bundle"])
         preset = saved["preset"]
-        cfg = _saved_agent_config(args.agent_algo, saved)
+        cfg = saved_agent_config(args.agent_algo, saved)
         run_dir = Path(args.resume)
     else:
         preset = resolve_preset(args.preset)
@@ -369,14 +383,17 @@ def main(argv: list[str] | None = None) -> Path:
 
         record = {**_config_record(args, preset, cfg), "from_bundle": {
             "file": str(bundle[0]), "source": bundle[1]["source"],
-            "paper_run_id": bundle[1]["paper_run_id"], "created": bundle[1]["created"]}}
+            "paper_run_id": bundle[1]["paper_run_id"], "created": bundle[1]["created"],
+            "explained_again": explain_again}}
         try:  # the explanations, then config.json, then the agent's records (evaluation last)
-            import_bundle(bundle[0], run_dir, record)
+            import_bundle(bundle[0], run_dir, record, explanations=not explain_again)
         except BundleError as e:
             raise SystemExit(str(e)) from None
-        print(f"[utility_jax] from bundle {bundle[0]} (run {bundle[1]['source']}): the agent's "
-              "records and explanations; no agent state, so the agent and explanation stages "
-              "are not run")
+        what = ("the agent's records and actors; the agent stage is not run, the explanation "
+                "stage runs again with this run's ML-IRL options" if explain_again else
+                "the agent's records and explanations; no agent state, so the agent and "
+                "explanation stages are not run")
+        print(f"[utility_jax] from bundle {bundle[0]} (run {bundle[1]['source']}): {what}")
     elif args.resume is None:
         (run_dir / "config.json").write_text(json.dumps(_config_record(args, preset, cfg),
                                                         indent=1))

@@ -27,8 +27,8 @@ cp "$log" "$OUT/"; cp -r "${PAPER_OUT:-/tmp/paper_out}" "$OUT/paper${OUT_TAG:-}"
 # come back from a call, so they are not copied one by one.
 (cd /tmp/pw && tar czf "$OUT/runs${OUT_TAG:-}.tgz" --exclude=checkpoints \
     --exclude=explanation_state --exclude=irl_progress --exclude='*.png' --exclude='buffer*' .)
-# The run's bundle (utility_jax.portable: agent records, explanations without Q_omega, and the
-# run's records; about 0.3 MB a seed) when its explanation is done: commit it under
+# The run's bundle (utility_jax.portable: agent records and final actors, explanations without
+# Q_omega, and the run's records; about 0.6 MB a seed) when its explanation is done: commit it under
 # results/bundles/, and later calls run UTILITY's variants on the same agent without training
 # or explaining it again (experiments/device/from_bundle.sh). A run from a bundle makes none.
 if [ -z "${NO_BUNDLE:-}" ] && [ -d "/tmp/pw/$name/explain" ] \

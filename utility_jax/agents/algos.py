@@ -61,6 +61,25 @@ def make_agent(algo: str, env: Any, cfg: Any = None, reward_fn=identity_reward, 
     return a.agent(cfg, env, reward_fn)
 
 
+def saved_agent_config(algo: str, saved: dict) -> Any:
+    """The agent's config of a run's config.json (or a bundle's copy of it), its JSON lists
+    back to the tuples of the config dataclass."""
+    agent = {k: tuple(v) if isinstance(v, list) else v for k, v in saved["agent"].items()}
+    return _algo(algo).config(**agent)
+
+
+def stacked_actor_template(agent: Any, seed: int, seeds: int) -> Any:
+    """The shapes (``jax.ShapeDtypeStruct``) of ``actor_params`` of ``seeds`` vmapped agents."""
+    import jax
+
+    from utility_jax.agents.runner import seed_keys
+    from utility_jax.agents.train import sweep_hparams
+
+    return jax.eval_shape(
+        jax.vmap(lambda k, h: actor_params(agent, agent.init(k, h))),
+        seed_keys(seed, seeds), sweep_hparams(default_hparams(agent), seeds))
+
+
 def default_hparams(agent: Any) -> Any:
     """The default sweepable hyperparameters of an agent object."""
     for a in ALGORITHMS.values():
