@@ -126,9 +126,7 @@ def final_actors(run_dir: Path, cfg: dict, env) -> Any:
     it has neither (its checkpoints deleted, or its bundle carried none)."""
     import jax
 
-    from utility_jax.agents.algos import actor_params, default_hparams
-    from utility_jax.agents.runner import seed_keys
-    from utility_jax.agents.train import sweep_hparams
+    from utility_jax.agents.algos import actor_params, sweep_init_args
     from utility_jax.checkpoint import latest_checkpoint, read_meta, restore_checkpoint
     from utility_jax.sharding import placed_like
 
@@ -137,10 +135,9 @@ def final_actors(run_dir: Path, cfg: dict, env) -> Any:
     latest = latest_checkpoint(Path(run_dir) / "agent" / "checkpoints")
     if latest is None or int(read_meta(latest)["chunks_done"]) != agent.cfg.num_chunks:
         return load_actors(run_dir, agent, seed, seeds)
-    keys, hps = seed_keys(seed, seeds), sweep_hparams(default_hparams(agent), seeds)
     # Placed on the default device, so that a checkpoint saved on several reads here too.
-    ts = restore_checkpoint(latest, placed_like(jax.eval_shape(jax.vmap(agent.init), keys, hps),
-                                                None))
+    shapes = jax.eval_shape(jax.vmap(agent.init), *sweep_init_args(agent, seed, seeds))
+    ts = restore_checkpoint(latest, placed_like(shapes, None))
     return jax.vmap(lambda t: actor_params(agent, t))(ts)
 
 

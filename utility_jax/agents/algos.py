@@ -19,10 +19,10 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from utility_jax.agents.ppo import PPO, PPOConfig, PPOHParams
-from utility_jax.agents.runner import run_sac
+from utility_jax.agents.runner import run_sac, seed_keys
 from utility_jax.agents.sac import SACHParams, identity_reward, policy_mode, policy_sample
 from utility_jax.agents.td3 import TD3, TD3Config, TD3HParams
-from utility_jax.agents.train import SAC, SACConfig
+from utility_jax.agents.train import SAC, SACConfig, sweep_hparams
 
 
 class Algorithm(NamedTuple):
@@ -68,16 +68,18 @@ def saved_agent_config(algo: str, saved: dict) -> Any:
     return _algo(algo).config(**agent)
 
 
+def sweep_init_args(agent: Any, seed: int, seeds: int) -> tuple[Any, Any]:
+    """(keys, hps) of ``jax.vmap(agent.init)`` for the sweep of seeds ``seed`` ..
+    ``seed + seeds - 1`` at the default hyperparameters (what ``run_agent`` starts from)."""
+    return seed_keys(seed, seeds), sweep_hparams(default_hparams(agent), seeds)
+
+
 def stacked_actor_template(agent: Any, seed: int, seeds: int) -> Any:
     """The shapes (``jax.ShapeDtypeStruct``) of ``actor_params`` of ``seeds`` vmapped agents."""
     import jax
 
-    from utility_jax.agents.runner import seed_keys
-    from utility_jax.agents.train import sweep_hparams
-
-    return jax.eval_shape(
-        jax.vmap(lambda k, h: actor_params(agent, agent.init(k, h))),
-        seed_keys(seed, seeds), sweep_hparams(default_hparams(agent), seeds))
+    return jax.eval_shape(jax.vmap(lambda k, h: actor_params(agent, agent.init(k, h))),
+                          *sweep_init_args(agent, seed, seeds))
 
 
 def default_hparams(agent: Any) -> Any:
