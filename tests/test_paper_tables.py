@@ -567,8 +567,7 @@ def test_merge_keeps_probe_runs_out_of_the_paper_tables(tmp_path, monkeypatch, c
     from utility_jax import run
 
     pt = load_experiment("paper_tables")
-    assert set(pt.PROBE_OPTIONS) == set(run.IMPROVE_OPTIONS) | {"irl_iterations",
-                                                                "irl_objective"}
+    assert set(pt.PROBE_OPTIONS) == set(run.IMPROVE_OPTIONS) | set(run.ML_IRL_FIELDS)
     paper = tmp_path / "results" / "paper"
     monkeypatch.setattr(pt, "PAPER_OUT", paper)
 
@@ -587,7 +586,8 @@ def test_merge_keeps_probe_runs_out_of_the_paper_tables(tmp_path, monkeypatch, c
     assert pt.merge([call], tmp_path / "results" / "irl_budget") == {"delayed_ant.json": 1}
     (call / "delayed_ant.json").write_text(json.dumps(results(theta_lr=None)))
     assert pt.merge([call], paper) == {"delayed_ant.json": 1}  # at the defaults
-    for probe in (["--irl-iterations", "3"], ["--theta-lr=1e-4"], ["--irl-objective", "episode"]):
+    for probe in (["--irl-iterations", "3"], ["--theta-lr=1e-4"], ["--irl-objective", "episode"],
+                  ["--irl-reward-lr", "1e-4"]):
         with pytest.raises(SystemExit):  # before any run: a probe needs a folder of its own
             pt.main(["--task", "point_mass", "--out", str(paper), "--work", str(tmp_path / "w"),
                      "--", *probe])

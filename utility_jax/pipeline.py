@@ -156,6 +156,8 @@ class PipelineConfig:
     irl_objective: str | None = None
     """Normalisation of ML-IRL's reward objective, ``"step"`` or ``"episode"``
     (`IRLConfig.objective`; None: the explanation preset's, ``"step"``)."""
+    irl_reward_lr: float | None = None
+    """Adam step of ML-IRL's reward network (None: IRLHParams's default, 1e-3)."""
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -227,6 +229,17 @@ def continued_config(agent_cfg: Any, improve_cfg: ImproveConfig) -> Any:
         total_env_steps=agent_cfg.learning_starts + improve_cfg.num_chunks * per_chunk)
 
 
+def explain_hparams(cfg: PipelineConfig):
+    """The explanation stage's ExplainHParams: the defaults, with ``cfg.irl_reward_lr`` where
+    given."""
+    from utility_jax.explain import ExplainHParams
+
+    hp = ExplainHParams()
+    if cfg.irl_reward_lr is not None:
+        hp = hp._replace(irl=hp.irl._replace(reward_lr=cfg.irl_reward_lr))
+    return hp
+
+
 def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: int, seeds: int,
                  progress: bool, log) -> list:
     """The explanation of every seed's agent (loaded when already on disk). The agent is a black
@@ -276,7 +289,8 @@ def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: in
         sel = actors if len(todo) == seeds else jax.tree_util.tree_map(
             lambda x: x[jnp.asarray(todo)], actors)
         keys = jnp.stack([jax.random.PRNGKey(20_000 + seed + i) for i in todo])
-        new = run_explanation_batched(env, act, sel, ecfg, [outs[i] for i in todo], keys)
+        new = run_explanation_batched(env, act, sel, ecfg, [outs[i] for i in todo], keys,
+                                      explain_hparams(cfg))
         for i, ex in zip(todo, new, strict=True):
             explanations[i] = ex
     return explanations

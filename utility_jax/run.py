@@ -119,6 +119,12 @@ class RunArgs:
     terminate, which keeps r_hat's level from making pi_hat fall; docs/explain.md,
     "Terminations"). Kept by --resume and a run from a bundle (the explanation was made with
     it)."""
+    irl_reward_lr: Optional[float] = None
+    """Adam step of ML-IRL's reward network (default IRLHParams.reward_lr, 1e-3; the ML-IRL
+    reference code's MuJoCo configs use 1e-4). The reward objective J = mean_D r_hat - mean_pi
+    r_hat grows with it where pi_hat cannot catch up with D, and pi_hat falls once r_hat on its
+    states plus the entropy bonus is negative (docs/explain.md, "Terminations"). Kept by --resume
+    and a run from a bundle (the explanation was made with it)."""
     agent_only: bool = False
     """Run only the agent and evaluate stages. A resumed --agent-only run stays one unless
     --no-agent-only is given, which goes on to the explanation and improvement stages."""
@@ -155,7 +161,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
         "budget_fraction": args.budget_fraction, "budget_reference": args.budget_reference,
         "demo_policy": args.demo_policy, "agent_only": args.agent_only,
         "irl_iterations": args.irl_iterations, "irl_objective": args.irl_objective,
-        **{k: getattr(args, k) for k in IMPROVE_OPTIONS},
+        "irl_reward_lr": args.irl_reward_lr, **{k: getattr(args, k) for k in IMPROVE_OPTIONS},
         "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
         "backend": jax.default_backend(),
@@ -176,7 +182,7 @@ def _check_resume(run_dir: Path, args: RunArgs) -> dict:
         raise RunDirError(f"{run_dir} is not a run directory (no config.json): pass the folder "
                           "that an earlier `python -m utility_jax.run` created")
     saved = json.loads(cfg_path.read_text())
-    for field in ("task", "delay", "episode_length", "irl_iterations", "irl_objective"):
+    for field in ("task", "delay", "episode_length", *ML_IRL_FIELDS):
         if field in args._explicit and saved.get(field) != getattr(args, field):
             raise RunDirError(
                 f"{run_dir} is a run of {field}={_shown(saved.get(field))}, not "
@@ -186,10 +192,13 @@ def _check_resume(run_dir: Path, args: RunArgs) -> dict:
 
 
 BUNDLE_FIELDS = ("task", "delay", "episode_length", "seeds", "seed", "agent_algo", "preset",
-                 "demo_policy", "irl_iterations", "irl_objective")
+                 "demo_policy", "irl_iterations", "irl_objective", "irl_reward_lr")
 """The RunArgs fields a run from a bundle takes from the bundle's run (they made its agent and
 explanations); the improvement's options (methods, budget, chunks, IMPROVE_OPTIONS) are its own."""
-EXPLAIN_FIELDS = ("demo_policy", "irl_iterations", "irl_objective")
+ML_IRL_FIELDS = ("irl_iterations", "irl_objective", "irl_reward_lr")
+"""The RunArgs fields that set ML-IRL (None: the preset's): kept by --resume, which refuses
+another value (the explanations were made with them)."""
+EXPLAIN_FIELDS = ("demo_policy", *ML_IRL_FIELDS)
 """The `BUNDLE_FIELDS` that only the explanation uses: given with another value, a run from a
 bundle that carries the agent's actors explains the agent again with them."""
 AGENT_OVERRIDES = ("total_env_steps", "num_envs", "grad_updates_per_step", "steps_per_chunk")
@@ -294,7 +303,7 @@ def main(argv: list[str] | None = None) -> Path:
     elif args.resume is not None:
         saved = _check_resume(Path(args.resume), args)
         for field in ("task", "delay", "episode_length", "seeds", "seed", "budget_fraction",
-                      "budget_reference", "improve_chunks", "irl_iterations", "irl_objective",
+                      "budget_reference", "improve_chunks", *ML_IRL_FIELDS,
                       *IMPROVE_OPTIONS):
             if field in saved:
                 setattr(args, field, saved[field])
@@ -334,6 +343,8 @@ def main(argv: list[str] | None = None) -> Path:
         raise SystemExit("--improve-chunks must be >= 1")
     if args.irl_iterations is not None and args.irl_iterations < 1:
         raise SystemExit(f"--irl-iterations must be >= 1 (got {args.irl_iterations})")
+    if args.irl_reward_lr is not None and not args.irl_reward_lr > 0:
+        raise SystemExit(f"--irl-reward-lr must be > 0 (got {args.irl_reward_lr})")
     if args.theta_lr is not None and not args.theta_lr >= 0:
         raise SystemExit(f"--theta-lr must be >= 0 (got {args.theta_lr}); 0 freezes the shaping")
     if args.critic_warmup_updates is not None and args.critic_warmup_updates < 0:
@@ -486,7 +497,8 @@ def main(argv: list[str] | None = None) -> Path:
                           demo_policy=args.demo_policy, theta_lr=args.theta_lr,
                           improve_init_alpha=args.improve_init_alpha,
                           irl_iterations=args.irl_iterations,
-                          irl_objective=args.irl_objective)
+                          irl_objective=args.irl_objective,
+                          irl_reward_lr=args.irl_reward_lr)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,
                           progress=args.progress, checkpoint_every=args.checkpoint_every,
                           mesh=mesh)

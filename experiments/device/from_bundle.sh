@@ -4,9 +4,10 @@
 # chunks). The task, setting and seeds are the bundle's; the methods are among utility,
 # shaping-only, constraint-only and shaping-no-diff (run at once, JOBS=3 by default); EXTRA adds
 # `utility_jax.run` options (e.g. "--improve-init-alpha 0.1", "--theta-lr 1e-4"); other ML-IRL
-# options ("--irl-objective step", "--irl-iterations N") explain the agent again from the
-# actors of a bundle exported from session 55's code on (an estimated 250-300 s for 5 walker2d
-# seeds at 120 iterations, before the methods; older bundles refuse them). The records
+# options ("--irl-objective step", "--irl-iterations N", "--irl-reward-lr X") explain the agent
+# again from the actors of a bundle exported from session 55's code on (230 s for 5 walker2d
+# seeds at 120 iterations on an H100 in session 56, before the methods; older bundles refuse
+# them). The records
 # go to /tmp/bundle_out (PAPER_OUT), not to the paper tables: on the dev CPU,
 # `python experiments/paper_tables.py --bundle-records BUNDLE --out results/PROBE` adds the
 # bundle's own run (its SAC continued and the variants at the defaults), and `--merge
