@@ -1,4 +1,5 @@
-"""Which of the agent's policies the pipeline hands to the explanation (``demo_policy``)."""
+"""Which of the agent's policies the pipeline hands to the explanation (``demo_policy``), and
+with which sweepable scalars (``irl_reward_lr``)."""
 
 from __future__ import annotations
 
@@ -15,23 +16,25 @@ from utility_jax.envs import make_env
 from utility_jax.presets import AGENT_PRESETS, improve_preset
 
 
-def _captured_policy(monkeypatch, tmp_path, demo_policy):
+def _captured_policy(monkeypatch, tmp_path, demo_policy, seen=None, **options):
     """Run the pipeline's explanation step with the explanation itself stubbed out; return the
-    black-box policy it was given, the agent and its (batched) actor parameters."""
+    black-box policy it was given, the agent and its (batched) actor parameters (and in
+    ``seen`` what else it was given)."""
     env = make_env("point_mass", delay=5, episode_length=10)
     agent = SAC(AGENT_PRESETS["tiny"], env)
     params, _ = jax.vmap(lambda k: sac_init(agent.nets, k, env.observation_size, SACHParams()))(
         jax.random.split(jax.random.PRNGKey(3), 2))
     ts = TrainState(params, None, None, None, None, None, None)
-    seen = {}
+    seen = {} if seen is None else seen
 
-    def fake_batched(env_, act, actors, ecfg, outs, keys):
-        seen["act"], seen["actors"] = act, actors
+    def fake_batched(env_, act, actors, ecfg, outs, keys, hp):
+        seen["act"], seen["actors"], seen["hp"] = act, actors, hp
         return [None] * len(outs)
 
     monkeypatch.setattr(explain_mod, "run_explanation_batched", fake_batched)
     cfg = pipeline.PipelineConfig(agent=agent.cfg, explain_preset="tiny",
-                                  improve=improve_preset("tiny"), demo_policy=demo_policy)
+                                  improve=improve_preset("tiny"), demo_policy=demo_policy,
+                                  **options)
     pipeline._explain_all(env, cfg, tmp_path, ts, agent, seed=0, seeds=2, progress=False,
                           log=lambda *_: None)
     return seen["act"], agent, params.actor
@@ -61,3 +64,15 @@ def test_stochastic_demo_policy_samples_the_agents_tanh_gaussian(monkeypatch, tm
 def test_unknown_demo_policy_is_refused(monkeypatch, tmp_path):
     with pytest.raises(ValueError, match="deterministic, stochastic"):
         _captured_policy(monkeypatch, tmp_path, "greedy")
+
+
+def test_irl_reward_lr_reaches_the_explanation_and_nothing_else_changes(monkeypatch, tmp_path):
+    from utility_jax.explain import ExplainHParams
+
+    default, set_lr = {}, {}
+    _captured_policy(monkeypatch, tmp_path / "a", "deterministic", default)
+    _captured_policy(monkeypatch, tmp_path / "b", "deterministic", set_lr, irl_reward_lr=1e-4)
+    assert default["hp"] == ExplainHParams()
+    assert set_lr["hp"].irl.reward_lr == 1e-4 != ExplainHParams().irl.reward_lr
+    assert set_lr["hp"]._replace(irl=set_lr["hp"].irl._replace(
+        reward_lr=ExplainHParams().irl.reward_lr)) == ExplainHParams()

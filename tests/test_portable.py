@@ -133,6 +133,10 @@ def test_a_run_from_a_bundle_refuses_what_needs_the_agent_or_another_run(source,
                                          "and its bundle has no agent actors"):
         run.main(["--from-bundle", str(old), "--out", str(tmp_path), "--no-progress",
                   "--irl-objective", "episode", "--methods", "utility"])
+    with pytest.raises(SystemExit, match=r"irl_reward_lr=None \(the default\), not 0.0001 "
+                                         "and its bundle has no agent actors"):
+        run.main(["--from-bundle", str(old), "--out", str(tmp_path), "--no-progress",
+                  "--irl-reward-lr", "1e-4", "--methods", "utility"])
     with pytest.raises(SystemExit, match="--total-env-steps changes the agent"):
         run.main(base + ["--total-env-steps", "999", "--methods", "utility"])
     with pytest.raises(SystemExit, match="give one of them"):

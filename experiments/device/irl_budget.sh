@@ -13,11 +13,13 @@
 # The records go to /tmp/irl_out, not to the paper tables: merge them with
 # `python experiments/paper_tables.py --merge /work/.device/N/paper --out results/irl_budget`.
 # OBJECTIVE=episode adds `--irl-objective episode` (ML-IRL's per-episode objective, session 54:
-# docs/explain.md, "Terminations") and "_episode" to the run's name.
-# Usage: [TASK=walker2d] [ITERS=120] [OBJECTIVE=episode] bash experiments/device/irl_budget.sh \
-#        SECONDS [NAME]
+# docs/explain.md, "Terminations") and "_episode" to the run's name; REWARD_LR=X adds
+# `--irl-reward-lr X` (ML-IRL's reward network's Adam step, session 56) and "_lrX".
+# Usage: [TASK=walker2d] [ITERS=120] [OBJECTIVE=episode] [REWARD_LR=1e-4] \
+#        bash experiments/device/irl_budget.sh SECONDS [NAME]
 export TASK=${TASK:-walker2d} SEEDS=${SEEDS:-5} JOBS=${JOBS:-3} PAPER_OUT=/tmp/irl_out
-export EXTRA="--irl-iterations ${ITERS:-120}${OBJECTIVE:+ --irl-objective $OBJECTIVE}"
-bash experiments/device/paper_cell.sh irl_budget "${1:-560}" \
-    "${2:-delayed_${TASK}_s${SEEDS}_irl${ITERS:-120}${OBJECTIVE:+_$OBJECTIVE}}" \
+export EXTRA="--irl-iterations ${ITERS:-120}${OBJECTIVE:+ --irl-objective $OBJECTIVE}\
+${REWARD_LR:+ --irl-reward-lr $REWARD_LR}"
+name=delayed_${TASK}_s${SEEDS}_irl${ITERS:-120}${OBJECTIVE:+_$OBJECTIVE}${REWARD_LR:+_lr$REWARD_LR}
+bash experiments/device/paper_cell.sh irl_budget "${1:-560}" "${2:-$name}" \
     sac utility constraint-only
