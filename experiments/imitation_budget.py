@@ -266,6 +266,21 @@ def find_runs(root: Path) -> list[Path]:
                   if "+" not in p.parent.name and (p.parent / "agent").is_dir())
 
 
+def unpacked(sources: list[Path], tmp: Path, script: str):
+    """(source, folder) per source: a folder as it is, a runs.tgz with its files of `READ`
+    unpacked under ``tmp``. SystemExit naming ``script`` for a source that does not exist."""
+    for i, src in enumerate(sources):
+        if not src.exists():
+            raise SystemExit(f"{script}: {src} does not exist")
+        root = src
+        if src.is_file():
+            root = tmp / str(i)
+            with tarfile.open(src) as tf:
+                keep = [m for m in tf.getmembers() if m.isfile() and Path(m.name).name in READ]
+                tf.extractall(root, members=keep, filter="data")
+        yield src, root
+
+
 def main(argv: list[str] | None = None) -> dict:
     """CLI entry point: read the runs, write the JSON and the table, print the table."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -279,16 +294,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
     rows, skipped = [], []
     with tempfile.TemporaryDirectory() as tmp:
-        for i, src in enumerate(args.runs):
-            if not src.exists():
-                raise SystemExit(f"imitation_budget: {src} does not exist")
-            root = src
-            if src.is_file():
-                root = Path(tmp) / str(i)
-                with tarfile.open(src) as tf:
-                    keep = [m for m in tf.getmembers() if m.isfile()
-                            and Path(m.name).name in READ]
-                    tf.extractall(root, members=keep, filter="data")
+        for src, root in unpacked(args.runs, Path(tmp), "imitation_budget"):
             for run_dir in find_runs(root):
                 try:
                     row = run_row(run_dir, args.records)

@@ -31,14 +31,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tarfile
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from imitation_budget import READ, _jsonl, agent_curves, falls, find_runs  # noqa: E402
+from imitation_budget import _jsonl, agent_curves, falls, find_runs, unpacked  # noqa: E402
 
 DEFAULT_REWARD_LR = 1e-3
 """IRLHParams.reward_lr's default: a run at it is labelled by its objective alone."""
@@ -133,12 +132,15 @@ def pair(runs: list[dict]) -> dict:
 
 
 def _fall(r: dict) -> str:
-    return "—" if r["fell_at"] is None else f"{r['fell_at']} ({'yes' if r['recovered'] else 'no'})"
+    if r["fell_at"] is None:
+        return "—"
+    return f"{r['fell_at']} ({'yes' if r['recovered'] else 'no'})"
 
 
 def markdown(p: dict) -> str:
     """The paired table, one row per seed and objective, and the summary lines."""
-    lines = ["| seed | agent final | ML-IRL variant | D's return | pi_hat | log-lik | action error "
+    lines = ["| seed | agent final | ML-IRL variant | D's return | pi_hat | log-lik "
+             "| action error "
              "| fell at iteration (back by the end?) | lowest r_hat level (iteration) "
              "| last level | lowest alive fraction after the first quarter "
              "| before the fall (or the end): iteration, J (largest so far), level + alpha H |",
@@ -198,16 +200,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
-        for i, src in enumerate(args.runs):
-            if not src.exists():
-                raise SystemExit(f"irl_objective_pair: {src} does not exist")
-            root = src
-            if src.is_file():
-                root = Path(tmp) / str(i)
-                with tarfile.open(src) as tf:
-                    keep = [m for m in tf.getmembers()
-                            if m.isfile() and Path(m.name).name in READ]
-                    tf.extractall(root, members=keep, filter="data")
+        for _, root in unpacked(args.runs, Path(tmp), "irl_objective_pair"):
             for run_dir in find_runs(root):
                 if (run_dir / "explain").is_dir():
                     runs.append(read_run(run_dir))
