@@ -1,7 +1,9 @@
 """How well ML-IRL's pi_hat imitates an agent, for variants of the ML-IRL budget (issue 4).
 
-Loads seed 0 of a trained agent from a ``python -m utility_jax.run`` run directory, collects m
-demonstrations with it (deterministic black box), then for each variant runs only ML-IRL (no
+Loads seed 0 of a trained agent from a ``python -m utility_jax.run`` run directory (or seed
+``--agent-seed`` of the agent actors that a bundle carries, ``--bundle``: ``utility_jax.portable``),
+collects m demonstrations with it (deterministic black box), then for each variant runs only
+ML-IRL (no
 Monte-Carlo stage) and records the imitation metrics of ``MLIRL.imitation_metrics``: pi_hat's
 deterministic return, the log-likelihood of D (uniform: -A log 2) and the action error (zero
 action for reference). Variants: number of ML-IRL iterations, behaviour-cloning warm start, reward
@@ -11,6 +13,9 @@ device call's limit goes on in the next call).
 
     python experiments/imitation_probe.py --agent-run runs/ant-cpu-3seeds --preset cpu \\
         --variants base it120 bc1000 bc1000_it120 --out results/cpu/imitation/ant.json
+    python experiments/imitation_probe.py \\
+        --bundle results/bundles/bundle_delayed_walker2d_s5_irl120_episode.tgz --agent-seed 3 \\
+        --preset gpu --variants it120 lr1e-4_it120 --out results/cpu/imitation/walker2d_s3.json
 """
 
 from __future__ import annotations
@@ -43,10 +48,15 @@ VARIANTS = {
     # r_hat's level where episodes terminate.
     "episode": {"objective": "episode"},
     "episode_it120": {"objective": "episode", "iterations": 120},
+    # The reward network's Adam step (IRLHParams.reward_lr, 1e-3; the ML-IRL reference code's
+    # MuJoCo configs: 1e-4), along which the separation of D and the learner grows (session 56).
+    "lr1e-4_it120": {"reward_lr": 1e-4, "iterations": 120},
+    "lr3e-4_it120": {"reward_lr": 3e-4, "iterations": 120},
 }
 """name -> overrides of IRLConfig (``iterations`` = SAC chunks of ML-IRL; ``alpha``: a fixed SAC
 temperature, i.e. ``init_alpha = alpha`` and ``alpha_lr = 0``; ``alpha_learned``: the learned
-temperature of the old default, from 0.1 with ``alpha_lr = 1e-3``; ``objective``: IRLConfig's).
+temperature of the old default, from 0.1 with ``alpha_lr = 1e-3``; ``objective``: IRLConfig's;
+``reward_lr``: IRLHParams's).
 ``base`` is the default at the results file's ``commit``: the learned temperature before
 d59b5d3, alpha = 1 from it on."""
 
@@ -71,7 +81,11 @@ def irl_config(base, v: dict):
 def main(argv=None) -> dict:
     """Command-line entry (see the module docstring)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--agent-run", type=Path, required=True)
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--agent-run", type=Path, help="a run directory with agent checkpoints")
+    src.add_argument("--bundle", type=Path, help="a bundle with the agent's actors")
+    p.add_argument("--agent-seed", type=int, default=None,
+                   help="with --bundle: which of its run's seeds demonstrates (its first)")
     p.add_argument("--preset", default="cpu", choices=["cpu", "gpu", "tiny"])
     p.add_argument("--num-demos", type=int, default=10)
     p.add_argument("--variants", nargs="+", default=["base", "it120", "bc1000", "bc1000_it120"])
@@ -96,19 +110,41 @@ def main(argv=None) -> dict:
     from utility_jax.explain.irl import MLIRL, IRLHParams
     from utility_jax.report.metrics import git_commit
 
-    saved = json.loads((a.agent_run / "config.json").read_text())
-    env = make_env(saved["task"], delay=saved["delay"], episode_length=saved["episode_length"])
-    sac, actor = load_agent_run(a.agent_run, env)
+    if a.bundle is not None:
+        from utility_jax.portable import BundleError, bundle_actors, read_bundle
+
+        try:
+            saved = read_bundle(a.bundle)["config"]
+            env = make_env(saved["task"], delay=saved["delay"],
+                           episode_length=saved["episode_length"])
+            sac, actors, _ = bundle_actors(a.bundle, env)
+        except BundleError as e:
+            raise SystemExit(f"imitation_probe: {e}") from None
+        first = int(saved.get("seed", 0))
+        agent_seed = first if a.agent_seed is None else a.agent_seed
+        if not first <= agent_seed < first + int(saved["seeds"]):
+            raise SystemExit(f"imitation_probe: --agent-seed {agent_seed} is not one of the "
+                             f"bundle's seeds {first}..{first + int(saved['seeds']) - 1}")
+        actor = jax.tree_util.tree_map(lambda x: x[agent_seed - first], actors)
+    else:
+        if a.agent_seed is not None:
+            raise SystemExit("imitation_probe: --agent-seed goes with --bundle (a run "
+                             "directory's seed 0 demonstrates)")
+        saved = json.loads((a.agent_run / "config.json").read_text())
+        env = make_env(saved["task"], delay=saved["delay"], episode_length=saved["episode_length"])
+        sac, actor = load_agent_run(a.agent_run, env)
+        agent_seed = 0
     agent = black_box(sac_policy_fn(sac.nets, deterministic=not a.stochastic_demos), actor)
     k_demo, k_irl, k_eval = jax.random.split(jax.random.PRNGKey(a.seed), 3)
     demos = jax.jit(lambda k: collect_demos(env, agent, k, a.num_demos))(k_demo)
     base = explain_preset(a.preset).irl
-    res = {"agent_run": str(a.agent_run), "task": saved["task"], "delay": saved["delay"],
+    res = {"agent_run": str(a.agent_run or a.bundle), "agent_seed": agent_seed,
+           "task": saved["task"], "delay": saved["delay"],
            "episode_length": saved["episode_length"], "num_demos": a.num_demos,
            "preset": a.preset, "seed": a.seed, "commit": git_commit(),
            "stochastic_demos": a.stochastic_demos,
            "device": jax.devices()[0].device_kind, "variants": {}}
-    same = ("agent_run", "task", "num_demos", "preset", "seed", "stochastic_demos")
+    same = ("agent_run", "agent_seed", "task", "num_demos", "preset", "seed", "stochastic_demos")
     if a.out.exists():
         old = json.loads(a.out.read_text())
         if all(old.get(k) == res[k] for k in same):
@@ -127,6 +163,8 @@ def main(argv=None) -> dict:
         hp = IRLHParams()
         if VARIANTS[name].get("alpha_learned"):  # the pre-session-5 default, whatever it is now
             hp = hp._replace(sac=hp.sac._replace(init_alpha=0.1, alpha_lr=1e-3))
+        if "reward_lr" in VARIANTS[name]:
+            hp = hp._replace(reward_lr=VARIANTS[name]["reward_lr"])
         if "alpha" in VARIANTS[name]:
             hp = hp._replace(sac=hp.sac._replace(init_alpha=VARIANTS[name]["alpha"], alpha_lr=0.0))
         st, curve = jax.jit(irl.train)(k_irl, demos, hp)
@@ -136,7 +174,7 @@ def main(argv=None) -> dict:
         m["iterations"] = irl.num_iterations
         m["irl_env_steps"] = int(cfg.sac.total_env_steps)
         m["bc_steps"], m["reward_steps"] = cfg.bc_steps, cfg.reward_steps
-        m["objective"] = cfg.objective
+        m["objective"], m["reward_lr"] = cfg.objective, float(hp.reward_lr)
         m["pi_hat_alive_fraction_last"] = float(curve["pi_hat_alive_fraction"][-1])
         m["objective_last"] = float(curve["irl_objective"][-1])
         m["alpha_final"] = float(jax.numpy.exp(st.sac.params.log_alpha))

@@ -203,6 +203,15 @@ def test_a_run_from_the_bundle_with_other_irl_options_explains_the_agent_again(s
     # Its bundle carries the actors it was given, so a probe of it can explain again too.
     again = portable.export_bundle(new, root / "fb_it2.tgz")
     assert portable.read_bundle(again)["agent_actors"]
+    # ... or demonstrate the agent without a run directory (experiments/imitation_probe.py).
+    agent, actors, cfg = portable.bundle_actors(bundle, env)
+    assert cfg["seeds"] == 2 and type(agent).__name__ == "SAC"
+    for y, z in zip(jax.tree_util.tree_leaves(actors), jax.tree_util.tree_leaves(
+            portable.final_actors(src, json.loads((src / "config.json").read_text()), env)),
+            strict=True):
+        np.testing.assert_array_equal(np.asarray(y), np.asarray(z))
+    with pytest.raises(portable.BundleError, match="carries no agent actors"):
+        portable.bundle_actors(_without_actors(bundle, root / "old_probe.tgz"), env)
 
 
 def test_export_refuses_a_run_without_its_explanation_or_agent(source, tmp_path):
@@ -294,3 +303,26 @@ def test_from_bundle_sh_reads_the_cell_of_its_bundle_or_stops_before_running(tmp
         assert got.returncode == 1, got.stderr
         assert "from_bundle.sh: " in got.stderr and why in got.stderr
         assert "exit:" not in got.stdout  # paper_cell.sh was not reached
+
+
+def test_imitation_probe_demonstrates_a_seed_of_a_bundles_actors(source, tmp_path):
+    """experiments/imitation_probe.py --bundle: ML-IRL alone on the demonstrations of one seed
+    of the actors a bundle carries; a seed the bundle lacks, --agent-seed without --bundle and
+    a bundle without actors are refused with the reason."""
+    from experiment_scripts import load_experiment
+
+    root, src, bundle = source
+    probe = load_experiment("imitation_probe")
+    args = ["--preset", "tiny", "--num-demos", "2", "--out", str(tmp_path / "p.json")]
+    res = probe.main(["--bundle", str(bundle), "--agent-seed", "1", *args,
+                      "--variants", "base", "lr3e-4_it120"])
+    assert res["agent_seed"] == 1 and res["agent_run"] == str(bundle)
+    base, lr = res["variants"]["base"], res["variants"]["lr3e-4_it120"]
+    assert base["reward_lr"] == pytest.approx(1e-3) and lr["reward_lr"] == pytest.approx(3e-4)
+    assert lr["iterations"] == 120 and len(lr["curve"]["irl_objective"]) == 120
+    with pytest.raises(SystemExit, match=r"--agent-seed 2 is not one of the bundle's seeds 0\.\.1"):
+        probe.main(["--bundle", str(bundle), "--agent-seed", "2", *args])
+    with pytest.raises(SystemExit, match="--agent-seed goes with --bundle"):
+        probe.main(["--agent-run", str(src), "--agent-seed", "1", *args])
+    with pytest.raises(SystemExit, match="carries no agent actors"):
+        probe.main(["--bundle", str(_without_actors(bundle, tmp_path / "old.tgz")), *args])
