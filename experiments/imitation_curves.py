@@ -38,6 +38,7 @@ def summary_rows(results: dict) -> list[dict]:
         level = np.asarray(curve["train_reward"], dtype=float)
         rows.append({
             "variant": name, "objective": v.get("objective", "step"),
+            "reward_lr": v.get("reward_lr", 1e-3),
             "iterations": v["iterations"], "agent": v["agent_return"],
             "pi_hat": v["pi_hat_return"], "pi_hat_std": v["pi_hat_return_std"],
             "log_likelihood": v["log_likelihood"], "action_error": v["action_error"],
@@ -54,15 +55,17 @@ def summary_rows(results: dict) -> list[dict]:
 def markdown(results: dict, rows: list[dict]) -> str:
     """The table of ``summary_rows`` with the file's provenance."""
     head = (f"{results['task']}, delay {results['delay']}, T = {results['episode_length']}, "
-            f"preset {results['preset']}, seed {results['seed']}, {results['num_demos']} "
+            f"preset {results['preset']}, agent seed {results.get('agent_seed', 0)}, key seed "
+            f"{results['seed']}, {results['num_demos']} "
             f"demonstrations, {results['device']}, commit {results['commit']}\n\n")
-    lines = ["| variant | objective | iterations | agent (D) | pi_hat | log-lik | action error "
-             "| first fall | lowest r_hat level (iteration) | last level "
+    lines = ["| variant | objective | reward lr | iterations | agent (D) | pi_hat | log-lik "
+             "| action error | first fall | lowest r_hat level (iteration) | last level "
              "| lowest alive fraction after the first quarter |",
-             "|---" * 11 + "|"]
+             "|---" * 12 + "|"]
     for r in rows:
         lines.append(
-            f"| {r['variant']} | {r['objective']} | {r['iterations']} | {r['agent']:.1f} "
+            f"| {r['variant']} | {r['objective']} | {r['reward_lr']:g} | {r['iterations']} "
+            f"| {r['agent']:.1f} "
             f"| {r['pi_hat']:.1f} ± {r['pi_hat_std']:.1f} | {r['log_likelihood']:.2f} "
             f"| {r['action_error']:.3f} | {r['fell_at'] or 'none'} "
             f"| {r['level_min']:.2f} ({r['level_min_at']}) | {r['level_last']:.2f} "
@@ -85,8 +88,9 @@ def plot(results: dict, path: Path) -> None:
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("ML-IRL iteration")
     axes[0].legend(fontsize=8)
-    fig.suptitle(f"{results['task']}: ML-IRL variants on seed {results['seed']}'s "
-                 f"demonstrations ({results['device']})", fontsize=10)
+    fig.suptitle(f"{results['task']}: ML-IRL variants on agent seed "
+                 f"{results.get('agent_seed', 0)}'s demonstrations (key seed {results['seed']}, "
+                 f"{results['device']})", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
