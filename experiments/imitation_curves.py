@@ -38,7 +38,7 @@ def summary_rows(results: dict) -> list[dict]:
         level = np.asarray(curve["train_reward"], dtype=float)
         rows.append({
             "variant": name, "objective": v.get("objective", "step"),
-            "reward_lr": v.get("reward_lr", 1e-3),
+            "reward_lr": v.get("reward_lr", 1e-3),  # files before session 56: 1e-3
             "iterations": v["iterations"], "agent": v["agent_return"],
             "pi_hat": v["pi_hat_return"], "pi_hat_std": v["pi_hat_return_std"],
             "log_likelihood": v["log_likelihood"], "action_error": v["action_error"],

@@ -111,13 +111,10 @@ def main(argv=None) -> dict:
     from utility_jax.report.metrics import git_commit
 
     if a.bundle is not None:
-        from utility_jax.portable import BundleError, bundle_actors, read_bundle
+        from utility_jax.portable import BundleError, bundle_actors
 
         try:
-            saved = read_bundle(a.bundle)["config"]
-            env = make_env(saved["task"], delay=saved["delay"],
-                           episode_length=saved["episode_length"])
-            sac, actors, _ = bundle_actors(a.bundle, env)
+            env, sac, actors, saved = bundle_actors(a.bundle)
         except BundleError as e:
             raise SystemExit(f"imitation_probe: {e}") from None
         first = int(saved.get("seed", 0))

@@ -138,7 +138,7 @@ def _fall(r: dict) -> str:
 
 
 def markdown(p: dict) -> str:
-    """The paired table, one row per seed and objective, and the summary lines."""
+    """The paired table, one row per seed and variant, and the summary lines."""
     lines = ["| seed | agent final | ML-IRL variant | D's return | pi_hat | log-lik "
              "| action error "
              "| fell at iteration (back by the end?) | lowest r_hat level (iteration) "

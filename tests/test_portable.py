@@ -204,14 +204,15 @@ def test_a_run_from_the_bundle_with_other_irl_options_explains_the_agent_again(s
     again = portable.export_bundle(new, root / "fb_it2.tgz")
     assert portable.read_bundle(again)["agent_actors"]
     # ... or demonstrate the agent without a run directory (experiments/imitation_probe.py).
-    agent, actors, cfg = portable.bundle_actors(bundle, env)
+    task_env, agent, actors, cfg = portable.bundle_actors(bundle)
+    assert task_env.episode_length == env.episode_length
     assert cfg["seeds"] == 2 and type(agent).__name__ == "SAC"
     for y, z in zip(jax.tree_util.tree_leaves(actors), jax.tree_util.tree_leaves(
             portable.final_actors(src, json.loads((src / "config.json").read_text()), env)),
             strict=True):
         np.testing.assert_array_equal(np.asarray(y), np.asarray(z))
     with pytest.raises(portable.BundleError, match="carries no agent actors"):
-        portable.bundle_actors(_without_actors(bundle, root / "old_probe.tgz"), env)
+        portable.bundle_actors(_without_actors(bundle, root / "old_probe.tgz"))
 
 
 def test_export_refuses_a_run_without_its_explanation_or_agent(source, tmp_path):

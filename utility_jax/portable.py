@@ -154,25 +154,27 @@ def load_actors(run_dir: Path, agent: Any, seed: int, seeds: int) -> Any:
                            f"the agent's actors in {path}")
 
 
-def bundle_actors(path: Path, env) -> tuple[Any, Any, dict]:
-    """(agent, stacked actors, the bundle's run config) of the bundle at ``path``: the agent's
-    final actors (seeds ``config["seed"]`` on), for a probe that demonstrates the agent without
-    a run directory. BundleError when it is not a bundle or carries no actors (exported before
-    session 55), or they do not fit this code's networks."""
+def bundle_actors(path: Path) -> tuple[Any, Any, Any, dict]:
+    """(env, agent, stacked actors, the bundle's run config) of the bundle at ``path``: its
+    run's task and the agent's final actors (seeds ``config["seed"]`` on), for a probe that
+    demonstrates the agent without a run directory. BundleError when it is not a bundle or
+    carries no actors (exported before session 55), or they do not fit this code's networks."""
     meta = read_bundle(path)
     cfg = meta["config"]
     if not meta.get("agent_actors"):
         raise BundleError(f"{path} carries no agent actors (exported before session 55): export "
                           "its run again with this code")
     from utility_jax.agents.algos import stacked_actor_template
+    from utility_jax.envs import make_env
 
+    env = make_env(cfg["task"], delay=cfg["delay"], episode_length=cfg["episode_length"])
     agent = _agent_of(cfg, env)
     with tarfile.open(path, "r:gz") as tar:
         raw = tar.extractfile(ACTORS).read()
     seed, seeds = int(cfg.get("seed", 0)), int(cfg["seeds"])
     actors = _leaves_fitting(raw, stacked_actor_template(agent, seed, seeds),
                              f"the agent's actors in {path}")
-    return agent, actors, cfg
+    return env, agent, actors, cfg
 
 
 def export_bundle(run_dir: Path, dest: Path, records_dir: Path | None = None) -> Path:

@@ -160,8 +160,7 @@ def _config_record(args: RunArgs, preset: str, cfg) -> dict:
         "agent_algo": args.agent_algo, "improve_chunks": args.improve_chunks,
         "budget_fraction": args.budget_fraction, "budget_reference": args.budget_reference,
         "demo_policy": args.demo_policy, "agent_only": args.agent_only,
-        "irl_iterations": args.irl_iterations, "irl_objective": args.irl_objective,
-        "irl_reward_lr": args.irl_reward_lr, **{k: getattr(args, k) for k in IMPROVE_OPTIONS},
+        **{k: getattr(args, k) for k in (*ML_IRL_FIELDS, *IMPROVE_OPTIONS)},
         "agent": dataclasses.asdict(cfg),
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
         "backend": jax.default_backend(),
@@ -191,13 +190,13 @@ def _check_resume(run_dir: Path, args: RunArgs) -> dict:
     return saved
 
 
-BUNDLE_FIELDS = ("task", "delay", "episode_length", "seeds", "seed", "agent_algo", "preset",
-                 "demo_policy", "irl_iterations", "irl_objective", "irl_reward_lr")
-"""The RunArgs fields a run from a bundle takes from the bundle's run (they made its agent and
-explanations); the improvement's options (methods, budget, chunks, IMPROVE_OPTIONS) are its own."""
 ML_IRL_FIELDS = ("irl_iterations", "irl_objective", "irl_reward_lr")
 """The RunArgs fields that set ML-IRL (None: the preset's): kept by --resume, which refuses
 another value (the explanations were made with them)."""
+BUNDLE_FIELDS = ("task", "delay", "episode_length", "seeds", "seed", "agent_algo", "preset",
+                 "demo_policy", *ML_IRL_FIELDS)
+"""The RunArgs fields a run from a bundle takes from the bundle's run (they made its agent and
+explanations); the improvement's options (methods, budget, chunks, IMPROVE_OPTIONS) are its own."""
 EXPLAIN_FIELDS = ("demo_policy", *ML_IRL_FIELDS)
 """The `BUNDLE_FIELDS` that only the explanation uses: given with another value, a run from a
 bundle that carries the agent's actors explains the agent again with them."""
