@@ -59,8 +59,9 @@ def env_steps_for_updates(updates: float, num_envs: int, updates_per_step: int,
 
 FALL_FRACTION = 0.25
 """A stochastic return below this fraction of the best so far is a fall, once that best is
-positive and at least half of the curve's maximum (so the noise of the first iterations, before
-pi_hat has learned anything, is not one)."""
+positive, at least half of the curve's maximum, and above the first iteration's return by more
+than that return's size (so the noise of the first iterations, before pi_hat has learned
+anything, is not one, nor a learner that never climbed above its first return)."""
 
 
 def falls(returns: np.ndarray) -> tuple[int | None, bool]:
@@ -68,8 +69,10 @@ def falls(returns: np.ndarray) -> tuple[int | None, bool]:
     back to at least 1 - `FALL_FRACTION` of the best before that fall)."""
     returns = np.asarray(returns, dtype=float)
     top, best = float(returns.max(initial=0.0)), -np.inf
+    first = float(returns[0]) if returns.size else 0.0
     for i, x in enumerate(returns):
-        if best > 0 and best >= 0.5 * top and x < FALL_FRACTION * best:
+        climbed = best - first > abs(first)
+        if best > 0 and best >= 0.5 * top and climbed and x < FALL_FRACTION * best:
             return i + 1, bool(returns[-1] >= (1 - FALL_FRACTION) * best)
         best = max(best, x)
     return None, False

@@ -96,12 +96,16 @@ def test_an_archive_reads_as_its_folder_and_incomplete_runs_are_named(tmp_path):
 def test_a_fall_is_a_drop_below_a_quarter_of_the_best_once_pi_hat_has_learned(tmp_path):
     """`falls`: the first iteration whose stochastic return is below a quarter of the best so
     far, counted once that best is at least half of the curve's maximum (the first iterations'
-    noise around 0 is not a fall), and whether the curve is back to 3/4 of that best at the end;
-    a negative curve (halfcheetah's) never falls. The run's rows carry it and r_hat's level."""
+    noise around 0 is not a fall, nor a learner that never climbed above its first return), and
+    whether the curve is back to 3/4 of that best at the end; a negative curve (halfcheetah's)
+    never falls. The run's rows carry it and r_hat's level."""
     assert ib.falls(np.array([3.0, -30.0, 50.0, 100.0, 104.0, 20.0, -3.0, -3.0])) == (6, False)
     assert ib.falls(np.array([3.0, -30.0, 100.0, 20.0, 90.0])) == (4, True)
     assert ib.falls(np.array([3.0, -30.0, 50.0, 100.0, 80.0])) == (None, False)
     assert ib.falls(np.array([-30.0, -20.0, -28.0])) == (None, False)
+    # seed 1 of session 57's reward-step probe: a learner that only went down from its first 3.3
+    assert ib.falls(np.array([3.3, -10.0, -25.0, -20.0])) == (None, False)
+    assert ib.falls(np.array([3.3, 4.0, -25.0, 60.0, 5.0])) == (5, False)
     run = _write_run(tmp_path)
     irl = run / "explain" / "seed3" / "irl_metrics.jsonl"
     irl.write_text("\n".join(json.dumps({"pi_hat_return_stochastic": x, "train_reward": -k})
