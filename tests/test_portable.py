@@ -327,3 +327,50 @@ def test_imitation_probe_demonstrates_a_seed_of_a_bundles_actors(source, tmp_pat
         probe.main(["--agent-run", str(src), "--agent-seed", "1", *args])
     with pytest.raises(SystemExit, match="carries no agent actors"):
         probe.main(["--bundle", str(_without_actors(bundle, tmp_path / "old.tgz")), *args])
+
+
+def test_an_agent_only_bundle_continues_a_cell_cut_before_its_explanation(source, tmp_path):
+    """A run cut after its agent stage (no explanation yet) exports an agent-only bundle; a run
+    from it explains the agent and equals the uncut run: the same explanations and the same
+    method, bit for bit. Probes that need explanations refuse it, and without the agent's
+    actors there is nothing to export."""
+    import run_dir_tools
+
+    root, src, _ = source
+    cut = tmp_path / "cut"
+    shutil.copytree(src, cut, symlinks=True)
+    shutil.rmtree(cut / "explain")
+    shutil.rmtree(cut / method_dir("constraint-only"))
+    with pytest.raises(RunDirError, match="seed 0 .* has no saved explanation"):
+        portable.export_bundle(cut, tmp_path / "full.tgz")
+    bundle = portable.export_bundle(cut, tmp_path / "agent.tgz", agent_only=True)
+    meta = portable.read_bundle(bundle)
+    assert not portable.explained(meta) and meta["agent_actors"]
+    assert portable.explained(portable.read_bundle(source[2]))
+    with tarfile.open(bundle) as tar:
+        assert not [n for n in tar.getnames() if n.startswith("explain/")]
+    with pytest.raises(portable.BundleError, match="agent-only bundle"):
+        run_dir_tools.load_seed_explanation(bundle, 1)
+    new = run.main(["--from-bundle", str(bundle), "--out", str(root), "--name", "fb_agent",
+                    "--methods", "constraint-only", "--no-progress"])
+    assert json.loads((new / "config.json").read_text())["from_bundle"]["explained_again"]
+    assert not (new / "agent" / "checkpoints").exists()
+    env = make_env("point_mass", delay=5, episode_length=10)
+    for seed in (0, 1):
+        a, b = (load_explanation(d / "explain" / f"seed{seed}", env, explain_preset("tiny"))
+                for d in (src, new))
+        for y, z in zip(jax.tree_util.tree_leaves(portable._carried(a)),
+                        jax.tree_util.tree_leaves(portable._carried(b)), strict=True):
+            np.testing.assert_array_equal(np.asarray(y), np.asarray(z))
+    want = _final_state(src, "constraint-only")
+    got = _final_state(new, "constraint-only")
+    assert got[0] == want[0] and got[1].keys() == want[1].keys()
+    for k, v in got[1].items():
+        np.testing.assert_array_equal(v, want[1][k])
+    # The explained run from it exports a whole bundle again (it keeps the actors it was given).
+    assert portable.explained(portable.read_bundle(portable.export_bundle(
+        new, tmp_path / "again.tgz")))
+    shutil.rmtree(cut / "agent" / "checkpoints")
+    with pytest.raises(RunDirError, match="agent-only bundle is nothing without"):
+        portable.export_bundle(cut, tmp_path / "none.tgz", agent_only=True)
+    assert not (tmp_path / "none.tgz").exists() and not (tmp_path / "none.tgz.tmp").exists()

@@ -16,7 +16,12 @@ box): a run from it given other ML-IRL options (``--irl-objective``, ``--irl-ite
 ``--demo-policy``) explains the agent again with them, with the same demonstration keys as the
 bundle's run, instead of importing the explanations; the agent stage is still not run.
 
-    python -m utility_jax.portable export RUN_DIR BUNDLE.tgz [--records RESULTS_DIR]
+An *agent-only* bundle (``export --agent-only``) carries the agent's records and actors but no
+explanations: what a cell cut after its agent stage (a device call's timeout) leaves, so that a
+call on another machine continues it from the explanation stage instead of training the agent
+again. A run from it always explains the agent, with the run's ML-IRL options.
+
+    python -m utility_jax.portable export RUN_DIR BUNDLE.tgz [--records RESULTS_DIR] [--agent-only]
     python -m utility_jax.portable show BUNDLE.tgz
 
 ``--records``: a folder of ``experiments/paper_tables.py`` results files; the records of the run
@@ -177,12 +182,16 @@ def bundle_actors(path: Path) -> tuple[Any, Any, Any, dict]:
     return env, agent, actors, cfg
 
 
-def export_bundle(run_dir: Path, dest: Path, records_dir: Path | None = None) -> Path:
+def export_bundle(run_dir: Path, dest: Path, records_dir: Path | None = None,
+                  agent_only: bool = False) -> Path:
     """Write the bundle of the explained run ``run_dir`` to ``dest`` (a .tgz, written whole:
-    to a temporary file, then renamed) and return ``dest``.
+    to a temporary file, then renamed) and return ``dest``. With ``agent_only`` the bundle
+    leaves the explanations out (bundle.json's ``explained`` is False) and must carry the
+    agent's actors: a run from it explains the agent again.
 
     Raises RunDirError when ``run_dir`` is not a run directory, its agent stage is not finished,
-    or a seed's explanation is missing (each message says what to run first)."""
+    a seed's explanation is missing, or (``agent_only``) the agent's final actors cannot be had
+    (each message says what to run first)."""
     import jax
 
     from utility_jax.envs import make_env
@@ -208,11 +217,12 @@ def export_bundle(run_dir: Path, dest: Path, records_dir: Path | None = None) ->
     meta: dict[str, Any] = {"format": FORMAT, "version": VERSION, "source": run_dir.name,
                             "paper_run_id": run_id, "config": cfg,
                             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                            "explanation_metrics": {}, "records": []}
+                            "explanation_metrics": {}, "records": [],
+                            "explained": not agent_only}
     with tarfile.open(tmp, "w:gz") as tar:
         for f in AGENT_FILES:
             tar.add(run_dir / "agent" / f, arcname=f"agent/{f}")
-        for seed, d in _seed_dirs(run_dir, cfg):
+        for seed, d in () if agent_only else _seed_dirs(run_dir, cfg):
             try:
                 ex = load_explanation(d, env, ecfg)
             except CheckpointError as e:
@@ -227,9 +237,18 @@ def export_bundle(run_dir: Path, dest: Path, records_dir: Path | None = None) ->
         try:
             actors = final_actors(run_dir, cfg, env)
         except Exception as e:  # noqa: BLE001 - an extra: the bundle is of use without it
+            if agent_only:
+                tmp.unlink(missing_ok=True)
+                raise RunDirError(f"the agent's final actors of {run_dir} cannot be read "
+                                  f"({type(e).__name__}: {e}), and an agent-only bundle is "
+                                  "nothing without them") from e
             print(f"[portable] the agent's actors are left out of {dest} ({type(e).__name__}: "
                   f"{e}): runs from it cannot explain the agent again", file=sys.stderr)
             actors = None
+        if actors is None and agent_only:
+            tmp.unlink(missing_ok=True)
+            raise RunDirError(f"{run_dir} keeps no final agent checkpoint (nor actors from a "
+                              "bundle), and an agent-only bundle is nothing without the actors")
         if actors is not None:
             _add_bytes(tar, ACTORS, _npz(jax.tree_util.tree_leaves(actors)))
         meta["agent_actors"] = actors is not None
@@ -238,6 +257,12 @@ def export_bundle(run_dir: Path, dest: Path, records_dir: Path | None = None) ->
         _add_bytes(tar, "bundle.json", json.dumps(meta, indent=1).encode())
     tmp.replace(dest)
     return dest
+
+
+def explained(meta: dict) -> bool:
+    """Whether the bundle whose bundle.json is ``meta`` carries its run's explanations (every
+    bundle but an agent-only one)."""
+    return bool(meta.get("explained", True))
 
 
 def read_bundle(path: Path) -> dict:
@@ -271,8 +296,8 @@ def import_bundle(path: Path, run_dir: Path, config: dict, explanations: bool = 
     then). Returns the bundle's bundle.json.
 
     Raises BundleError when the bundle is unreadable, its arrays do not fit its own config
-    (exported by code with other network sizes), or ``explanations`` is False and it has no
-    actors."""
+    (exported by code with other network sizes), ``explanations`` is False and it has no
+    actors, or ``explanations`` is True and it is an agent-only bundle."""
     import dataclasses
 
     import jax.numpy as jnp
@@ -285,6 +310,10 @@ def import_bundle(path: Path, run_dir: Path, config: dict, explanations: bool = 
     meta = read_bundle(path)
     cfg = meta["config"]
     run_dir = Path(run_dir)
+    if explanations and not explained(meta):
+        raise BundleError(f"{path} is an agent-only bundle (no explanations): a run from it "
+                          "explains the agent (`python -m utility_jax.run --from-bundle`), and "
+                          "a probe needs the bundle of an explained run")
     if not explanations and not meta.get("agent_actors"):
         raise BundleError(f"{path} has no agent actors (exported before session 55), so its "
                           "agent cannot be explained again: export the run again")
@@ -326,7 +355,7 @@ def import_bundle(path: Path, run_dir: Path, config: dict, explanations: bool = 
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``export RUN_DIR BUNDLE [--records DIR]`` or ``show BUNDLE``."""
+    """``export RUN_DIR BUNDLE [--records DIR] [--agent-only]`` or ``show BUNDLE``."""
     import argparse
 
     p = argparse.ArgumentParser(prog="python -m utility_jax.portable", description=__doc__,
@@ -337,14 +366,18 @@ def main(argv: list[str] | None = None) -> None:
     e.add_argument("bundle", type=Path, help="the bundle to write (.tgz)")
     e.add_argument("--records", type=Path, default=None,
                    help="folder of paper_tables results files: the run's records go along")
+    e.add_argument("--agent-only", action="store_true",
+                   help="leave the explanations out (a run whose agent stage alone is done): a "
+                        "run from the bundle explains the agent")
     s = sub.add_parser("show", help="print what a bundle holds")
     s.add_argument("bundle", type=Path)
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     try:
         if args.verb == "export":
-            out = export_bundle(args.run_dir, args.bundle, args.records)
+            out = export_bundle(args.run_dir, args.bundle, args.records, args.agent_only)
             meta = read_bundle(out)
             print(f"[portable] wrote {out} ({out.stat().st_size / 1e6:.2f} MB): "
+                  f"{'agent only, ' if args.agent_only else ''}"
                   f"{meta['config']['task']}, {meta['config']['seeds']} seed(s), "
                   f"{len(meta['records'])} record(s) of run {meta['paper_run_id']}"
                   + ("" if meta["agent_actors"] else "; no agent actors (no final checkpoint)"))
@@ -357,6 +390,7 @@ def main(argv: list[str] | None = None) -> None:
                                 "seeds": c["seeds"], "seed": c.get("seed", 0),
                                 "agent_algo": c.get("agent_algo", "sac"),
                                 "agent_actors": bool(meta.get("agent_actors")),
+                                "explained": explained(meta),
                                 "records": [sorted(r["methods"]) for r in meta["records"]]},
                              indent=1))
     except (BundleError, RunDirError) as err:

@@ -218,8 +218,10 @@ def _adopt_bundle_config(args: RunArgs, meta: dict) -> bool:
     ``meta``; SystemExit when one given on the command line differs, or an agent budget option
     is given. Where the bundle carries the agent's actors (``portable.ACTORS``), the
     `EXPLAIN_FIELDS` given keep their values; returns whether one of them differs from the
-    bundle's, i.e. whether the run explains the agent again instead of importing the
-    explanations."""
+    bundle's or the bundle is agent-only (``portable.explained``), i.e. whether the run explains
+    the agent again instead of importing the explanations."""
+    from utility_jax.portable import explained
+
     given = [k for k in AGENT_OVERRIDES if k in args._explicit]
     if given:
         raise SystemExit(f"--{given[0].replace('_', '-')} changes the agent, which a run from a "
@@ -241,7 +243,7 @@ def _adopt_bundle_config(args: RunArgs, meta: dict) -> bool:
                              "(a run from a bundle keeps the agent and explanations it was made "
                              "with)")
         setattr(args, field, value)
-    return explain_again
+    return explain_again or not explained(meta)
 
 
 def _read_evaluation(path: Path) -> dict | None:

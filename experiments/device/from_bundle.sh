@@ -7,7 +7,9 @@
 # options ("--irl-objective step", "--irl-iterations N", "--irl-reward-lr X") explain the agent
 # again from the actors of a bundle exported from session 55's code on (230 s for 5 walker2d
 # seeds at 120 iterations on an H100 in session 56, before the methods; older bundles refuse
-# them). The records
+# them), and so does an agent-only bundle (agent_bundle_NAME.tgz, from a cell cut before its
+# explanation); such a run writes $OUT/bundle_NAME.tgz of its new explanations after the timed
+# command (about 40 s; NO_BUNDLE=1 skips it). The records
 # go to /tmp/bundle_out (PAPER_OUT), not to the paper tables: on the dev CPU,
 # `python experiments/paper_tables.py --bundle-records BUNDLE --out results/PROBE` adds the
 # bundle's own run (its SAC continued and the variants at the defaults), and `--merge

@@ -30,9 +30,17 @@ cp "$log" "$OUT/"; cp -r "${PAPER_OUT:-/tmp/paper_out}" "$OUT/paper${OUT_TAG:-}"
 # The run's bundle (utility_jax.portable: agent records and final actors, explanations without
 # Q_omega, and the run's records; about 0.6 MB a seed) when its explanation is done: commit it under
 # results/bundles/, and later calls run UTILITY's variants on the same agent without training
-# or explaining it again (experiments/device/from_bundle.sh). A run from a bundle makes none.
-if [ -z "${NO_BUNDLE:-}" ] && [ -d "/tmp/pw/$name/explain" ] \
-    && ! grep -q '"from_bundle"' "/tmp/pw/$name/config.json" 2> /dev/null; then
-  python -m utility_jax.portable export "/tmp/pw/$name" "$OUT/bundle_$name.tgz" \
-      --records "${PAPER_OUT:-/tmp/paper_out}" || echo "bundle not written (see above)"
+# or explaining it again (experiments/device/from_bundle.sh). A run from a bundle that imported
+# its explanations makes none; one that explained the agent again makes one of its new
+# explanations. A cell cut after its agent stage but before its explanation (the call's timeout)
+# leaves an agent-only bundle, $OUT/agent_bundle_NAME.tgz (records and actors): from_bundle.sh
+# with it continues the cell's UTILITY variants on another machine from the explanation stage.
+run=/tmp/pw/$name
+if [ -z "${NO_BUNDLE:-}" ] && [ -f "$run/agent/evaluation.json" ] \
+    && ! grep -q '"explained_again": false' "$run/config.json" 2> /dev/null; then
+  if ! { [ -d "$run/explain" ] && python -m utility_jax.portable export "$run" \
+           "$OUT/bundle_$name.tgz" --records "${PAPER_OUT:-/tmp/paper_out}"; }; then
+    python -m utility_jax.portable export "$run" "$OUT/agent_bundle_$name.tgz" --agent-only \
+        --records "${PAPER_OUT:-/tmp/paper_out}" || echo "no bundle written (see above)"
+  fi
 fi
