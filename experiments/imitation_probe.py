@@ -52,11 +52,14 @@ VARIANTS = {
     # MuJoCo configs: 1e-4), along which the separation of D and the learner grows (session 56).
     "lr1e-4_it120": {"reward_lr": 1e-4, "iterations": 120},
     "lr3e-4_it120": {"reward_lr": 3e-4, "iterations": 120},
+    # r_hat = 0 at the start (IRLHParams.reward_init_scale = 0): at 1e-4 the random init's
+    # ranking of the learner above D took 57-74 iterations to undo on three GPU seeds (session 57).
+    "lr1e-4_zero_it120": {"reward_lr": 1e-4, "reward_init_scale": 0.0, "iterations": 120},
 }
 """name -> overrides of IRLConfig (``iterations`` = SAC chunks of ML-IRL; ``alpha``: a fixed SAC
 temperature, i.e. ``init_alpha = alpha`` and ``alpha_lr = 0``; ``alpha_learned``: the learned
 temperature of the old default, from 0.1 with ``alpha_lr = 1e-3``; ``objective``: IRLConfig's;
-``reward_lr``: IRLHParams's).
+``reward_lr``, ``reward_init_scale``: IRLHParams's).
 ``base`` is the default at the results file's ``commit``: the learned temperature before
 d59b5d3, alpha = 1 from it on."""
 
@@ -160,8 +163,9 @@ def main(argv=None) -> dict:
         hp = IRLHParams()
         if VARIANTS[name].get("alpha_learned"):  # the pre-session-5 default, whatever it is now
             hp = hp._replace(sac=hp.sac._replace(init_alpha=0.1, alpha_lr=1e-3))
-        if "reward_lr" in VARIANTS[name]:
-            hp = hp._replace(reward_lr=VARIANTS[name]["reward_lr"])
+        for field in ("reward_lr", "reward_init_scale"):
+            if field in VARIANTS[name]:
+                hp = hp._replace(**{field: VARIANTS[name][field]})
         if "alpha" in VARIANTS[name]:
             hp = hp._replace(sac=hp.sac._replace(init_alpha=VARIANTS[name]["alpha"], alpha_lr=0.0))
         st, curve = jax.jit(irl.train)(k_irl, demos, hp)
@@ -172,6 +176,7 @@ def main(argv=None) -> dict:
         m["irl_env_steps"] = int(cfg.sac.total_env_steps)
         m["bc_steps"], m["reward_steps"] = cfg.bc_steps, cfg.reward_steps
         m["objective"], m["reward_lr"] = cfg.objective, float(hp.reward_lr)
+        m["reward_init_scale"] = float(hp.reward_init_scale)
         m["pi_hat_alive_fraction_last"] = float(curve["pi_hat_alive_fraction"][-1])
         m["objective_last"] = float(curve["irl_objective"][-1])
         m["alpha_final"] = float(jax.numpy.exp(st.sac.params.log_alpha))

@@ -76,11 +76,14 @@ def seed_row(explain_dir: Path) -> dict:
 
 def variant(explanation: dict) -> str:
     """The label of an explanation's ML-IRL options: its objective, and its reward network's
-    Adam step where that is not the default (``"step"``, ``"step, reward lr 0.0001"``)."""
+    Adam step and initial output scale where they are not the defaults (``"step"``, ``"step,
+    reward lr 0.0001"``, ``"step, reward lr 0.0001, reward init x0"``)."""
     objective = explanation["config"]["explain"]["irl"].get("objective", "step")
-    lr = explanation["config"].get("hparams", {}).get("irl", {}).get("reward_lr",
-                                                                      DEFAULT_REWARD_LR)
-    return objective if float(lr) == DEFAULT_REWARD_LR else f"{objective}, reward lr {lr:g}"
+    irl = explanation["config"].get("hparams", {}).get("irl", {})
+    lr = float(irl.get("reward_lr", DEFAULT_REWARD_LR))
+    scale = float(irl.get("reward_init_scale", 1.0))  # explanations before session 57: 1
+    return ", ".join([objective] + ([f"reward lr {lr:g}"] if lr != DEFAULT_REWARD_LR else [])
+                     + ([f"reward init x{scale:g}"] if scale != 1.0 else []))
 
 
 def read_run(run_dir: Path) -> dict:

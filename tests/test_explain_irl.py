@@ -290,6 +290,38 @@ def test_ml_irl_iterations_compile_once_and_move_the_reward():
     np.testing.assert_allclose(float(jnp.exp(st.sac.params.log_alpha)), 1.0, rtol=1e-6)
 
 
+def test_reward_init_scale_zero_starts_r_hat_at_zero_and_the_reward_step_moves_it():
+    """IRLHParams.reward_init_scale multiplies the output layer's initial kernel: 1 is flax's
+    init, bit for bit; 0 gives r_hat = 0 on every pair (so J = 0 before the first reward step)
+    and the first iteration's reward step still moves it (the output kernel's gradient is the
+    last hidden layer's activations, not 0)."""
+    env = make_env("point_mass", delay=5, episode_length=10)
+    pol = lambda o, k: jnp.clip(o[:, 2:] / 0.2, -1.0, 1.0)
+    demos = jax.jit(lambda k: collect_demos(env, pol, k, 4))(jax.random.PRNGKey(0))
+    irl = _tiny_irl(env)
+    key = jax.random.PRNGKey(1)
+    one = jax.jit(irl.init)(key, demos, IRLHParams(reward_lr=1e-2))
+    half = jax.jit(irl.init)(key, demos, IRLHParams(reward_lr=1e-2, reward_init_scale=0.5))
+    zero_hp = IRLHParams(reward_lr=1e-2, reward_init_scale=0.0)
+    zero = jax.jit(irl.init)(key, demos, zero_hp)
+    net = irl.net.init(jax.random.split(key, 4)[1], demos.obs[0, :1], demos.action[0, :1])
+    for a, b in zip(jax.tree_util.tree_leaves(one.reward_params.net),
+                    jax.tree_util.tree_leaves(net), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    r1, r_half = (apply_reward(irl.net, s.reward_params, demos.obs, demos.action)
+                  for s in (one, half))
+    assert float(jnp.std(r1)) > 1e-3
+    # tanh clip: r = clip tanh(raw / clip); halving the raw output halves r to first order.
+    np.testing.assert_allclose(np.asarray(r_half), 0.5 * np.asarray(r1), rtol=0.05, atol=1e-4)
+    obs = jax.random.normal(jax.random.PRNGKey(5), (64, env.observation_size)) * 3.0
+    act = jax.random.uniform(jax.random.PRNGKey(6), (64, env.action_size), minval=-1, maxval=1)
+    np.testing.assert_array_equal(np.asarray(apply_reward(irl.net, zero.reward_params, obs,
+                                                          act)), 0.0)
+    st, m = jax.jit(irl.iteration)(zero, demos, zero_hp)
+    r_after = apply_reward(irl.net, st.reward_params, demos.obs, demos.action)
+    assert float(jnp.std(r_after)) > 0.0 and np.isfinite(float(m["irl_objective"]))
+
+
 def test_policy_samples_auto_uses_the_buffer_only_while_its_rows_are_recent():
     """``policy_samples="auto"``: the learner's buffer while D's horizon T spans at most two
     iterations (T <= 2 * steps_per_chunk, here 20), fresh rollouts beyond, where the iteration is

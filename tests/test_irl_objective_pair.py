@@ -125,3 +125,18 @@ def test_a_reward_step_is_a_variant_of_its_own_and_the_defaults_are_the_referenc
     assert [r["variant"] for r in p["runs"]] == ["step", "step, reward lr 0.0001"]
     assert p["pi_hat_difference"]["per_seed"] == [5.0, 4.0]
     assert set(p["summary"]) == {"step", "step, reward lr 0.0001"}
+
+
+def test_a_zero_reward_init_is_labelled_and_older_explanations_read_as_the_default():
+    """The label names IRLHParams.reward_init_scale where it is not 1; an explanation.json
+    written before that field existed reads as 1."""
+    from utility_jax.explain.irl import IRLHParams
+
+    def ex(**irl):
+        return {"config": {"explain": {"irl": {"objective": "step"}}, "hparams": {"irl": irl}}}
+
+    assert IRLHParams().reward_init_scale == 1.0
+    assert iop.variant(ex(reward_lr=1e-3)) == "step"
+    assert iop.variant(ex(reward_lr=1e-4, reward_init_scale=0.0)) == (
+        "step, reward lr 0.0001, reward init x0")
+    assert iop.variant(ex(reward_lr=1e-3, reward_init_scale=1.0)) == "step"

@@ -587,7 +587,7 @@ def test_merge_keeps_probe_runs_out_of_the_paper_tables(tmp_path, monkeypatch, c
     (call / "delayed_ant.json").write_text(json.dumps(results(theta_lr=None)))
     assert pt.merge([call], paper) == {"delayed_ant.json": 1}  # at the defaults
     for probe in (["--irl-iterations", "3"], ["--theta-lr=1e-4"], ["--irl-objective", "episode"],
-                  ["--irl-reward-lr", "1e-4"]):
+                  ["--irl-reward-lr", "1e-4"], ["--irl-reward-init-scale", "0"]):
         with pytest.raises(SystemExit):  # before any run: a probe needs a folder of its own
             pt.main(["--task", "point_mass", "--out", str(paper), "--work", str(tmp_path / "w"),
                      "--", *probe])

@@ -76,3 +76,14 @@ def test_irl_reward_lr_reaches_the_explanation_and_nothing_else_changes(monkeypa
     assert set_lr["hp"].irl.reward_lr == 1e-4 != ExplainHParams().irl.reward_lr
     assert set_lr["hp"]._replace(irl=set_lr["hp"].irl._replace(
         reward_lr=ExplainHParams().irl.reward_lr)) == ExplainHParams()
+
+
+def test_irl_reward_init_scale_reaches_the_explanation_and_nothing_else_changes(monkeypatch,
+                                                                                tmp_path):
+    from utility_jax.explain import ExplainHParams
+
+    seen = {}
+    _captured_policy(monkeypatch, tmp_path, "deterministic", seen, irl_reward_init_scale=0.0)
+    assert seen["hp"].irl.reward_init_scale == 0.0 != ExplainHParams().irl.reward_init_scale
+    assert seen["hp"]._replace(irl=seen["hp"].irl._replace(
+        reward_init_scale=ExplainHParams().irl.reward_init_scale)) == ExplainHParams()

@@ -158,6 +158,9 @@ class PipelineConfig:
     (`IRLConfig.objective`; None: the explanation preset's, ``"step"``)."""
     irl_reward_lr: float | None = None
     """Adam step of ML-IRL's reward network (None: IRLHParams's default, 1e-3)."""
+    irl_reward_init_scale: float | None = None
+    """Factor on ML-IRL's reward network's initial output layer (None: IRLHParams's default, 1;
+    0: r_hat = 0 at the start)."""
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -230,13 +233,15 @@ def continued_config(agent_cfg: Any, improve_cfg: ImproveConfig) -> Any:
 
 
 def explain_hparams(cfg: PipelineConfig):
-    """The explanation stage's ExplainHParams: the defaults, with ``cfg.irl_reward_lr`` where
-    given."""
+    """The explanation stage's ExplainHParams: the defaults, with ``cfg.irl_reward_lr`` and
+    ``cfg.irl_reward_init_scale`` where given."""
     from utility_jax.explain import ExplainHParams
 
     hp = ExplainHParams()
     if cfg.irl_reward_lr is not None:
         hp = hp._replace(irl=hp.irl._replace(reward_lr=cfg.irl_reward_lr))
+    if cfg.irl_reward_init_scale is not None:
+        hp = hp._replace(irl=hp.irl._replace(reward_init_scale=cfg.irl_reward_init_scale))
     return hp
 
 

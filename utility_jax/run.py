@@ -125,6 +125,11 @@ class RunArgs:
     r_hat grows with it where pi_hat cannot catch up with D, and pi_hat falls once r_hat on its
     states plus the entropy bonus is negative (docs/explain.md, "Terminations"). Kept by --resume
     and a run from a bundle (the explanation was made with it)."""
+    irl_reward_init_scale: Optional[float] = None
+    """Factor on the initial output-layer weights of ML-IRL's reward network (default
+    IRLHParams.reward_init_scale, 1: flax's init; 0: r_hat = 0 at the start, so the random init
+    ranks no pair above D's: docs/explain.md, "Terminations"). Kept by --resume and a run from a
+    bundle (the explanation was made with it)."""
     agent_only: bool = False
     """Run only the agent and evaluate stages. A resumed --agent-only run stays one unless
     --no-agent-only is given, which goes on to the explanation and improvement stages."""
@@ -190,7 +195,7 @@ def _check_resume(run_dir: Path, args: RunArgs) -> dict:
     return saved
 
 
-ML_IRL_FIELDS = ("irl_iterations", "irl_objective", "irl_reward_lr")
+ML_IRL_FIELDS = ("irl_iterations", "irl_objective", "irl_reward_lr", "irl_reward_init_scale")
 """The RunArgs fields that set ML-IRL (None: the preset's): kept by --resume, which refuses
 another value (the explanations were made with them)."""
 BUNDLE_FIELDS = ("task", "delay", "episode_length", "seeds", "seed", "agent_algo", "preset",
@@ -346,6 +351,9 @@ def main(argv: list[str] | None = None) -> Path:
         raise SystemExit(f"--irl-iterations must be >= 1 (got {args.irl_iterations})")
     if args.irl_reward_lr is not None and not args.irl_reward_lr > 0:
         raise SystemExit(f"--irl-reward-lr must be > 0 (got {args.irl_reward_lr})")
+    if args.irl_reward_init_scale is not None and not args.irl_reward_init_scale >= 0:
+        raise SystemExit("--irl-reward-init-scale must be >= 0 (got "
+                         f"{args.irl_reward_init_scale}); 0 starts r_hat at 0")
     if args.theta_lr is not None and not args.theta_lr >= 0:
         raise SystemExit(f"--theta-lr must be >= 0 (got {args.theta_lr}); 0 freezes the shaping")
     if args.critic_warmup_updates is not None and args.critic_warmup_updates < 0:
@@ -499,7 +507,8 @@ def main(argv: list[str] | None = None) -> Path:
                           improve_init_alpha=args.improve_init_alpha,
                           irl_iterations=args.irl_iterations,
                           irl_objective=args.irl_objective,
-                          irl_reward_lr=args.irl_reward_lr)
+                          irl_reward_lr=args.irl_reward_lr,
+                          irl_reward_init_scale=args.irl_reward_init_scale)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,
                           progress=args.progress, checkpoint_every=args.checkpoint_every,
                           mesh=mesh)

@@ -179,6 +179,11 @@ class IRLHParams(NamedTuple):
     saturated actions whatever r_hat said (docs/explain.md, "Temperature")."""
     reward_lr: Any = 1e-3
     """Adam learning rate of the reward network."""
+    reward_init_scale: Any = 1.0
+    """Factor on the reward network's initial output-layer weights (1: flax's default init; 0:
+    r_hat = 0 everywhere at the start, so that the first ranking of the learner's pairs against
+    D's comes from the reward step, not from the random init: docs/explain.md,
+    "Terminations")."""
     reward_weight_decay: Any = 1e-3
     """Decoupled weight decay of the reward network (optax.adamw)."""
     bc_lr: Any = 1e-3
@@ -235,6 +240,18 @@ def alive_fraction(env_state: Any, length: int) -> jax.Array:
     n = jnp.sum(done)
     mean_len = jnp.sum(jnp.where(done, env_state.info["last_length"], 0)) / jnp.maximum(n, 1)
     return jnp.where(n > 0, jnp.clip(mean_len / length, 1.0 / length, 1.0), 1.0)
+
+
+def scaled_output_layer(net_params: Any, num_hidden: int, scale: Any) -> Any:
+    """``net_params`` of a RewardNet with its output layer's kernel (the MLP's last Dense, after
+    ``num_hidden`` hidden layers) multiplied by ``scale``; its bias is flax's zero already."""
+    last = f"Dense_{num_hidden}"
+
+    def scaled(path, leaf):
+        names = [getattr(k, "key", None) for k in path]
+        return leaf * scale if last in names and names[-1] == "kernel" else leaf
+
+    return jax.tree_util.tree_map_with_path(scaled, net_params)
 
 
 def apply_reward(net: RewardNet, reward_params: RewardParams, obs, action) -> jax.Array:
@@ -329,7 +346,9 @@ class MLIRL:
         flat_obs = demos.obs.reshape(m * T, -1)
         flat_valid = demos.valid.reshape(m * T)
         mean, std = obs_stats(flat_obs, flat_valid)
-        net_params = self.net.init(k_rew, flat_obs[:1], demos.action.reshape(m * T, -1)[:1])
+        net_params = scaled_output_layer(
+            self.net.init(k_rew, flat_obs[:1], demos.action.reshape(m * T, -1)[:1]),
+            len(self.cfg.reward_hidden), hp.reward_init_scale)
         rp = RewardParams(net_params, mean, std)
         opt = _reward_opt(hp).init(net_params)
         if self.cfg.bc_steps > 0:
