@@ -149,6 +149,8 @@ def main(argv=None) -> dict:
         old = json.loads(a.out.read_text())
         if all(old.get(k) == res[k] for k in same):
             res["variants"] = old.get("variants", {})
+            for v in res["variants"].values():  # files before session 57: the file's commit
+                v.setdefault("commit", old.get("commit"))
     for name in a.variants:
         if name in res["variants"]:
             print(f"[imitation] {name}: already in {a.out}, skipped", flush=True)
@@ -175,6 +177,7 @@ def main(argv=None) -> dict:
         m["iterations"] = irl.num_iterations
         m["irl_env_steps"] = int(cfg.sac.total_env_steps)
         m["bc_steps"], m["reward_steps"] = cfg.bc_steps, cfg.reward_steps
+        m["commit"] = res["commit"]  # the file's ``commit`` is that of its last rerun
         m["objective"], m["reward_lr"] = cfg.objective, float(hp.reward_lr)
         m["reward_init_scale"] = float(hp.reward_init_scale)
         m["pi_hat_alive_fraction_last"] = float(curve["pi_hat_alive_fraction"][-1])

@@ -25,6 +25,13 @@ def test_rerun_skips_the_variants_its_file_holds_and_adds_the_others(tmp_path, c
     assert list(second["variants"]) == ["base", "episode"]
     assert second["variants"]["base"] == first["variants"]["base"]  # kept, not recomputed
     assert [second["variants"][v]["objective"] for v in ("base", "episode")] == ["step", "episode"]
+    # Each variant says the commit it ran at: a file written before that did reads as its own.
+    assert second["variants"]["episode"]["commit"] == second["commit"]
+    older = json.loads(out.read_text())
+    del older["variants"]["base"]["commit"]
+    out.write_text(json.dumps({**older, "commit": "0ld"}))
+    assert probe.main(args + ["--variants", "base"])["variants"]["base"]["commit"] == "0ld"
+    out.write_text(json.dumps(second))
     # Each variant keeps ML-IRL's per-iteration curve, one value per iteration, and its falls.
     for v in second["variants"].values():
         its = v["iterations"]
