@@ -238,11 +238,8 @@ def explain_hparams(cfg: PipelineConfig):
     from utility_jax.explain import ExplainHParams
 
     hp = ExplainHParams()
-    if cfg.irl_reward_lr is not None:
-        hp = hp._replace(irl=hp.irl._replace(reward_lr=cfg.irl_reward_lr))
-    if cfg.irl_reward_init_scale is not None:
-        hp = hp._replace(irl=hp.irl._replace(reward_init_scale=cfg.irl_reward_init_scale))
-    return hp
+    given = {"reward_lr": cfg.irl_reward_lr, "reward_init_scale": cfg.irl_reward_init_scale}
+    return hp._replace(irl=hp.irl._replace(**{k: v for k, v in given.items() if v is not None}))
 
 
 def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: int, seeds: int,

@@ -234,21 +234,19 @@ def export_bundle(run_dir: Path, dest: Path, records_dir: Path | None = None,
                        _npz(jax.tree_util.tree_leaves(_carried(ex))))
             tar.add(d / "explanation.json", arcname=f"explain/seed{seed}/explanation.json")
             meta["explanation_metrics"][str(seed)] = ex.metrics
+        why = "it keeps no final agent checkpoint (nor actors from a bundle)"
         try:
             actors = final_actors(run_dir, cfg, env)
         except Exception as e:  # noqa: BLE001 - an extra: the bundle is of use without it
-            if agent_only:
-                tmp.unlink(missing_ok=True)
-                raise RunDirError(f"the agent's final actors of {run_dir} cannot be read "
-                                  f"({type(e).__name__}: {e}), and an agent-only bundle is "
-                                  "nothing without them") from e
-            print(f"[portable] the agent's actors are left out of {dest} ({type(e).__name__}: "
-                  f"{e}): runs from it cannot explain the agent again", file=sys.stderr)
             actors = None
+            why = f"its agent's final actors cannot be read ({type(e).__name__}: {e})"
+            if not agent_only:
+                print(f"[portable] the agent's actors are left out of {dest} ({why}): runs from "
+                      "it cannot explain the agent again", file=sys.stderr)
         if actors is None and agent_only:
             tmp.unlink(missing_ok=True)
-            raise RunDirError(f"{run_dir} keeps no final agent checkpoint (nor actors from a "
-                              "bundle), and an agent-only bundle is nothing without the actors")
+            raise RunDirError(f"{run_dir}: {why}, and an agent-only bundle is nothing without "
+                              "the actors")
         if actors is not None:
             _add_bytes(tar, ACTORS, _npz(jax.tree_util.tree_leaves(actors)))
         meta["agent_actors"] = actors is not None
