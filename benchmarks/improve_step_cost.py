@@ -83,6 +83,7 @@ def main(argv=None) -> dict:
     from utility_jax.presets import agent_preset, improve_preset, resolve_preset
     from utility_jax.report.metrics import git_commit
 
+    t_start = time.perf_counter()
     preset = resolve_preset(args.preset)
     env = make_env(args.task, delay=20, episode_length=100)
     icfg = improve_preset(preset)
@@ -128,17 +129,22 @@ def main(argv=None) -> dict:
            "device": str(jax.devices()[0].device_kind),
            "machine": platform.processor() or platform.machine(),
            "env_steps_per_chunk_per_seed": u_steps, "timed_chunks": args.chunks}
-    # Alternate the two methods chunk by chunk after their compiles, so drift hits both alike.
-    u_first = _first_call_s(u_chunk, ist, (hps, ctx))
-    s_first = _first_call_s(s_chunk, ts, (hp_sac,))
-    ist = jax.jit(jax.vmap(imp.init))(keys, hps, ctx)
-    ts = jax.jit(jax.vmap(sac.init))(keys, hp_sac)
-    res.update({"utility_first_call_s": u_first, "sac_continued_first_call_s": s_first})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     u_times, s_times = [], []
+    # Each phase is printed and recorded as it ends, so a call cut by its limit says where its
+    # time went (session 58: a walker2d call ended before any line).
+    res["setup_s"] = time.perf_counter() - t_start
     _write(args.out, res, u_times, s_times, None, partial=True)
-    print(f"first calls (compile): UTILITY {u_first:.1f} s, SAC continued {s_first:.1f} s",
-          flush=True)
+    print(f"env, networks and initial states: {res['setup_s']:.1f} s", flush=True)
+    # Alternate the two methods chunk by chunk after their compiles, so drift hits both alike.
+    res["utility_first_call_s"] = u_first = _first_call_s(u_chunk, ist, (hps, ctx))
+    _write(args.out, res, u_times, s_times, None, partial=True)
+    print(f"first call (compile) of UTILITY's chunk: {u_first:.1f} s", flush=True)
+    res["sac_continued_first_call_s"] = s_first = _first_call_s(s_chunk, ts, (hp_sac,))
+    ist = jax.jit(jax.vmap(imp.init))(keys, hps, ctx)
+    ts = jax.jit(jax.vmap(sac.init))(keys, hp_sac)
+    _write(args.out, res, u_times, s_times, None, partial=True)
+    print(f"first call (compile) of SAC continued's chunk: {s_first:.1f} s", flush=True)
     for i in range(args.chunks):
         t = time.perf_counter()
         ist, m = u_chunk(ist, hps, ctx)

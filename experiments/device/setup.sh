@@ -16,3 +16,5 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
 mkdir -p /tmp/paper_out /tmp/pw /tmp/bench
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+# SECONDS: since the calling script began (the wheels' install is most of it on a fresh machine).
+echo "setup.sh: ready ${SECONDS} s into the call"
