@@ -1,5 +1,6 @@
 """benchmarks/improve_step_cost.py: the record a cut call keeps (its full run is a GPU benchmark;
-on the 2-core CPU its two compiles alone take about 4 minutes, so it is not run here)."""
+on the 2-core CPU ant's two compiles alone take about 4 minutes, so only a tiny point_mass run is
+tested whole, and that one is marked slow)."""
 
 from __future__ import annotations
 
@@ -42,3 +43,18 @@ def test_no_timed_chunk_is_refused_before_any_work(capsys):
     with pytest.raises(SystemExit):
         bench.main(["--chunks", "0"])
     assert "--chunks must be at least 1" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_a_whole_tiny_run_records_each_phase_and_a_complete_ratio(tmp_path):
+    """The whole benchmark on point_mass at the tiny preset (about a minute on the 2-core CPU):
+    the record carries each phase's time (what a cut device call keeps) and one full chunk pair."""
+    out = tmp_path / "step_cost.json"
+    rec = bench.main(["--task", "point_mass", "--preset", "tiny", "--seeds", "1", "--chunks", "1",
+                      "--out", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(rec))
+    assert not rec["partial"] and rec["timed_chunks_done"] == 1
+    assert rec["setup_s"] > 0 and rec["utility_first_call_s"] > 0
+    assert rec["sac_continued_first_call_s"] > 0
+    assert rec["steady_ratio_utility_vs_sac_continued"] == pytest.approx(
+        rec["utility_chunk_s"][0] / rec["sac_continued_chunk_s"][0])
