@@ -165,9 +165,8 @@ def main(argv=None) -> dict:
         hp = IRLHParams()
         if VARIANTS[name].get("alpha_learned"):  # the pre-session-5 default, whatever it is now
             hp = hp._replace(sac=hp.sac._replace(init_alpha=0.1, alpha_lr=1e-3))
-        for field in ("reward_lr", "reward_init_scale"):
-            if field in VARIANTS[name]:
-                hp = hp._replace(**{field: VARIANTS[name][field]})
+        hp = hp._replace(**{f: VARIANTS[name][f] for f in ("reward_lr", "reward_init_scale")
+                            if f in VARIANTS[name]})
         if "alpha" in VARIANTS[name]:
             hp = hp._replace(sac=hp.sac._replace(init_alpha=VARIANTS[name]["alpha"], alpha_lr=0.0))
         st, curve = jax.jit(irl.train)(k_irl, demos, hp)

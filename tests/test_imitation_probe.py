@@ -13,7 +13,8 @@ TINY_AGENT = ["--task", "point_mass", "--delay", "5", "--episode-length", "10", 
               "tiny", "--no-progress", "--agent-only", "--seeds", "1"]
 
 
-def test_rerun_skips_the_variants_its_file_holds_and_adds_the_others(tmp_path, capsys):
+def test_rerun_skips_the_variants_its_file_holds_and_adds_the_others(tmp_path, capsys,
+                                                                     monkeypatch):
     probe = load_experiment("imitation_probe")
     d = run.main(TINY_AGENT + ["--out", str(tmp_path), "--name", "a"])
     out = tmp_path / "imitation.json"
@@ -51,6 +52,11 @@ def test_rerun_skips_the_variants_its_file_holds_and_adds_the_others(tmp_path, c
     out.write_text(json.dumps({**other, "num_demos": 3}))
     third = probe.main(args + ["--variants", "base"])
     assert list(third["variants"]) == ["base"]
+    # A variant's IRLHParams overrides reach ML-IRL, and its record says them.
+    monkeypatch.setitem(probe.VARIANTS, "zero", {"reward_lr": 1e-4, "reward_init_scale": 0.0})
+    zero = probe.main(args + ["--variants", "zero"])["variants"]["zero"]
+    assert (zero["reward_lr"], zero["reward_init_scale"]) == (pytest.approx(1e-4), 0.0)
+    assert third["variants"]["base"]["reward_init_scale"] == 1.0
 
 
 def test_curves_refuse_a_file_without_curves(tmp_path):
