@@ -100,7 +100,11 @@ def main(argv=None) -> dict:
 
     sac = SAC(ccfg, env)
     hp_sac = sweep_hparams(SACHParams(), n)
-    ts = jax.jit(jax.vmap(sac.init))(keys, hp_sac)
+    # jitted once: the states are built again after the first calls (which donate them), and
+    # a second jax.jit(jax.vmap(...)) would trace and compile the warm-up again (session 59: a
+    # walker2d call spent its last 100 s there)
+    s_init = jax.jit(jax.vmap(sac.init))
+    ts = s_init(keys, hp_sac)
 
     # UTILITY's context: pi_hat = the agent's actor; a real r_hat net and a real cost (K = 10).
     net = RewardNet((64, 64), 10.0)
@@ -116,7 +120,8 @@ def main(argv=None) -> dict:
     ctx = ctx._replace(actor=jax.tree_util.tree_map(jnp.copy, ts.params.actor))
     imp = Improver(icfg, env, scaled_reward_fn(net), cost_fn)
     hps = sweep_hparams(ImproveHParams(budget=0.5), n)
-    ist = jax.jit(jax.vmap(imp.init))(keys, hps, ctx)
+    u_init = jax.jit(jax.vmap(imp.init))
+    ist = u_init(keys, hps, ctx)
 
     u_chunk = jax.jit(jax.vmap(imp.chunk), donate_argnums=(0,))
     s_chunk = jax.jit(jax.vmap(lambda s, h: sac.chunk(s, h, None)), donate_argnums=(0,))
@@ -141,10 +146,13 @@ def main(argv=None) -> dict:
     _write(args.out, res, u_times, s_times, None, partial=True)
     print(f"first call (compile) of UTILITY's chunk: {u_first:.1f} s", flush=True)
     res["sac_continued_first_call_s"] = s_first = _first_call_s(s_chunk, ts, (hp_sac,))
-    ist = jax.jit(jax.vmap(imp.init))(keys, hps, ctx)
-    ts = jax.jit(jax.vmap(sac.init))(keys, hp_sac)
     _write(args.out, res, u_times, s_times, None, partial=True)
     print(f"first call (compile) of SAC continued's chunk: {s_first:.1f} s", flush=True)
+    t = time.perf_counter()
+    ist, ts = u_init(keys, hps, ctx), s_init(keys, hp_sac)
+    jax.block_until_ready((ist, ts))
+    res["reinit_s"] = time.perf_counter() - t
+    print(f"initial states again (compiled once): {res['reinit_s']:.1f} s", flush=True)
     for i in range(args.chunks):
         t = time.perf_counter()
         ist, m = u_chunk(ist, hps, ctx)

@@ -55,6 +55,6 @@ def test_a_whole_tiny_run_records_each_phase_and_a_complete_ratio(tmp_path):
     assert json.loads(out.read_text()) == json.loads(json.dumps(rec))
     assert not rec["partial"] and rec["timed_chunks_done"] == 1
     assert rec["setup_s"] > 0 and rec["utility_first_call_s"] > 0
-    assert rec["sac_continued_first_call_s"] > 0
+    assert rec["sac_continued_first_call_s"] > 0 and rec["reinit_s"] > 0
     assert rec["steady_ratio_utility_vs_sac_continued"] == pytest.approx(
         rec["utility_chunk_s"][0] / rec["sac_continued_chunk_s"][0])
