@@ -69,6 +69,18 @@ def unpack_runs(src: Path, dest: Path, names: tuple[str, ...]) -> Path:
     return dest
 
 
+def unpack_sources(sources: list[Path], tmp: Path, names: tuple[str, ...],
+                   prog: str) -> list[Path]:
+    """:func:`unpack_runs` of each source into a folder of its own under ``tmp``; a source that
+    does not exist ends the script (``prog`` names it)."""
+    roots = []
+    for i, src in enumerate(sources):
+        if not src.exists():
+            raise SystemExit(f"{prog}: {src} does not exist")
+        roots.append(unpack_runs(src, tmp / str(i), names))
+    return roots
+
+
 def find_cells(root: Path) -> dict[str, dict]:
     """{cell name: {"task", "methods": {method: metrics path}, "run_id"}} of the run directories
     under ``root`` (paper_tables.py's ``--work`` layout): each method in its lane
@@ -306,11 +318,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--out", type=Path, default=Path("results/shaping_drift"))
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
-        roots = []
-        for i, src in enumerate(args.runs):
-            if not src.exists():
-                raise SystemExit(f"shaping_drift: {src} does not exist")
-            roots.append(unpack_runs(src, Path(tmp) / str(i), ("metrics.jsonl", "config.json")))
+        roots = unpack_sources(args.runs, Path(tmp), ("metrics.jsonl", "config.json"),
+                               "shaping_drift")
         result = analyse(roots, only=args.only, threshold=args.threshold, n_boot=args.n_boot,
                          measure=args.drift)
     result["sources"] = [str(s) for s in args.runs]

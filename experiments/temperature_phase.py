@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling scripts, when imported
-from shaping_drift import find_cells, read_metrics, unpack_runs  # noqa: E402
+from shaping_drift import find_cells, read_metrics, unpack_sources  # noqa: E402
 
 FROM_PI_HAT = ("utility", "shaping-only", "constraint-only", "shaping-no-diff",
                "rice-constraint")
@@ -128,12 +128,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--out", type=Path, default=Path("results/temperature_phase"))
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
-        roots = []
-        for i, src in enumerate(args.runs):
-            if not src.exists():
-                raise SystemExit(f"temperature_phase: {src} does not exist")
-            roots.append(unpack_runs(src, Path(tmp) / str(i), ("metrics.jsonl", "config.json",
-                                                               "paper_run_id")))
+        roots = unpack_sources(args.runs, Path(tmp),
+                               ("metrics.jsonl", "config.json", "paper_run_id"),
+                               "temperature_phase")
         result = analyse(roots, args.alpha_below)
     result["sources"] = [str(s) for s in args.runs]
     args.out.mkdir(parents=True, exist_ok=True)

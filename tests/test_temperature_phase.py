@@ -58,3 +58,13 @@ def test_a_cell_whose_agent_never_cools_says_so_and_folders_without_a_cell_are_r
     (tmp_path / "empty").mkdir()
     with pytest.raises(SystemExit, match="no cell with a variant from pi_hat"):
         phase.analyse([tmp_path / "empty"])
+
+
+def test_main_writes_json_and_tables_and_refuses_a_missing_source(tmp_path):
+    _cell(tmp_path / "runs")
+    res = phase.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")])
+    assert json.loads((tmp_path / "out" / "temperature_phase.json").read_text()) == \
+        json.loads(json.dumps(res))
+    assert "### dense_ant_s5" in (tmp_path / "out" / "temperature_phase.md").read_text()
+    with pytest.raises(SystemExit, match="does not exist"):
+        phase.main([str(tmp_path / "nowhere")])
