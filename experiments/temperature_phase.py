@@ -39,14 +39,13 @@ FROM_PI_HAT = ("utility", "shaping-only", "constraint-only", "shaping-no-diff",
 
 def chunk_means(metrics: dict[tuple[int, int], dict]) -> list[dict]:
     """Per chunk, in order: env steps and the seed means of eval_return and alpha."""
-    chunks = sorted({c for _, c in metrics})
-    out = []
-    for c in chunks:
-        rs = [r for (_, k), r in sorted(metrics.items()) if k == c]
-        out.append({"chunk": c, "env_steps": int(rs[0]["env_steps"]), "seeds": len(rs),
-                    "eval_return": float(np.mean([r["eval_return"] for r in rs])),
-                    "alpha": float(np.mean([r["alpha"] for r in rs]))})
-    return out
+    by_chunk: dict[int, list[dict]] = {}
+    for (_, c), r in sorted(metrics.items()):
+        by_chunk.setdefault(c, []).append(r)
+    return [{"chunk": c, "env_steps": int(rs[0]["env_steps"]), "seeds": len(rs),
+             "eval_return": float(np.mean([r["eval_return"] for r in rs])),
+             "alpha": float(np.mean([r["alpha"] for r in rs]))}
+            for c, rs in sorted(by_chunk.items())]
 
 
 def agent_metrics(cell_dir: Path) -> Path | None:
@@ -128,8 +127,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--out", type=Path, default=Path("results/temperature_phase"))
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
-        roots = unpack_sources(args.runs, Path(tmp),
-                               ("metrics.jsonl", "config.json", "paper_run_id"),
+        roots = unpack_sources(args.runs, Path(tmp), ("metrics.jsonl", "config.json"),
                                "temperature_phase")
         result = analyse(roots, args.alpha_below)
     result["sources"] = [str(s) for s in args.runs]

@@ -27,7 +27,7 @@ def _cell(root, name="dense_ant_s5", seeds=2):
                "alpha": 0.8 / 2 ** c} for c in range(6) for s in range(seeds)])
     for m, sub in (("constraint-only", "constraint-only"), ("utility", "improve")):
         lane = root / f"{name}+{m}"
-        (lane).mkdir()
+        lane.mkdir()
         (lane / "config.json").write_text(json.dumps({"task": "ant"}))
         _metrics(lane / sub / "metrics.jsonl",
                  [{"seed": s, "chunk": c, "env_steps": 10 + 5 * c, "eval_return": -1.0 * c + s,
