@@ -41,9 +41,14 @@ OPTION_FLAGS = {k: "--" + k.replace("_", "-") for k in PROBE_OPTIONS}
 """How each probe option is written in a row's label (its ``utility_jax.run`` flag)."""
 
 
+def _flag_value(v) -> str:
+    """A flag's value as typed: numbers in short form (1e-04, 0.04), words as they are."""
+    return f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
+
+
 def option_label(record: dict) -> str:
     """The record's probe options as ``utility_jax.run`` flags, or ``defaults``."""
-    given = [f"{flag} {record[k]:g}" for k, flag in OPTION_FLAGS.items()
+    given = [f"{flag} {_flag_value(record[k])}" for k, flag in OPTION_FLAGS.items()
              if record.get(k) is not None]
     return " ".join(given) or "defaults"
 

@@ -59,6 +59,15 @@ def test_rows_pair_each_record_with_its_agents_sac_continued(tmp_path):
         [4, 26, 27], ddof=1))
 
 
+def test_word_valued_options_are_labelled_as_typed():
+    """--improve-init-alpha agent and --irl-objective episode are words, not numbers."""
+    none = {k: None for k in probe.PROBE_OPTIONS}
+    assert probe.option_label(none) == "defaults"
+    assert probe.option_label({**none, "improve_init_alpha": "agent", "irl_reward_lr": 1e-4,
+                               "irl_objective": "episode"}) == (
+        "--improve-init-alpha agent --irl-objective episode --irl-reward-lr 0.0001")
+
+
 def test_a_record_without_its_agents_sac_continued_is_refused(tmp_path):
     path = _records(tmp_path / "delayed_hopper.json")
     data = json.loads(path.read_text())

@@ -206,10 +206,49 @@ def test_improve_init_alpha_is_validated_recorded_and_reaches_the_hyperparameter
     np.testing.assert_allclose(default.sac.init_alpha, [ImproveHParams().sac.init_alpha] * 2)
     hp = improve_hparams(dataclasses.replace(base, improve_init_alpha=0.1), 0.0, 2)
     np.testing.assert_allclose(hp.sac.init_alpha, [0.1] * 2, rtol=1e-6)
+    from_agent = dataclasses.replace(base, improve_init_alpha="agent")
+    np.testing.assert_allclose(improve_hparams(from_agent, 0.0, 2, [0.2, 0.05]).sac.init_alpha,
+                               [0.2, 0.05], rtol=1e-6)
+    with pytest.raises(ValueError, match="needs the agents' temperatures"):
+        improve_hparams(from_agent, 0.0, 2)
     same = jax.tree_util.tree_map(lambda a, b: bool(np.all(a == b)),
                                   hp._replace(sac=hp.sac._replace(init_alpha=0.0)),
                                   default._replace(sac=default.sac._replace(init_alpha=0.0)))
     assert all(jax.tree_util.tree_leaves(same))
+
+
+def test_agent_final_alpha_takes_each_seeds_last_chunk_and_names_a_missing_seed():
+    from utility_jax.pipeline import agent_final_alpha
+
+    rows = [{"chunk": c, "seed": s, "alpha": 1.0 / (c + 1) + s} for c in range(3) for s in (3, 4)]
+    np.testing.assert_allclose(agent_final_alpha(rows, 3, 2), [1 / 3 + 3, 1 / 3 + 4], rtol=1e-6)
+    with pytest.raises(ValueError, match=r"seed\(s\) \[5\]"):
+        agent_final_alpha(rows, 4, 2)
+    with pytest.raises(ValueError, match="only a SAC agent"):
+        agent_final_alpha([{"chunk": 0, "seed": 0, "eval_return": 1.0}], 0, 1)
+
+
+@pytest.mark.slow
+def test_improve_init_alpha_agent_starts_each_seed_at_its_own_agents_temperature(tmp_path,
+                                                                                 capsys):
+    """--improve-init-alpha agent: refused for an agent without a temperature; otherwise each
+    seed's inner SAC starts at its own SAC agent's last recorded alpha (seeds 1 and 2 here)."""
+    from utility_jax.report.metrics import read_jsonl
+
+    with pytest.raises(SystemExit, match="needs a SAC agent"):
+        run.main(PIPE + ["--out", str(tmp_path), "--name", "td3", "--agent-algo", "td3",
+                         "--improve-init-alpha", "agent"])
+    assert not (tmp_path / "td3").exists()
+    d = run.main(PIPE + ["--out", str(tmp_path), "--name", "ag", "--seed", "1", "--seeds", "2",
+                         "--methods", "constraint-only", "--improve-init-alpha", "agent"])
+    assert json.loads((d / "config.json").read_text())["improve_init_alpha"] == "agent"
+    agent = read_jsonl(d / "agent" / "metrics.jsonl")
+    last = max(r["chunk"] for r in agent)
+    alphas = [next(r["alpha"] for r in agent if r["chunk"] == last and r["seed"] == s)
+              for s in (1, 2)]
+    assert alphas[0] != alphas[1] and 1.0 not in alphas  # per seed, not the default
+    assert (f"inner temperature from {[round(a, 4) for a in alphas]}"
+            in capsys.readouterr().out)
 
 
 def test_irl_options_set_ml_irl_and_a_resume_cannot_change_them(tmp_path):

@@ -148,9 +148,10 @@ class PipelineConfig:
     theta_lr: float | None = None
     """Adam step of the outer ascent on theta for the shaped variants (None: ImproveHParams's
     default, 1e-3)."""
-    improve_init_alpha: float | None = None
+    improve_init_alpha: float | str | None = None
     """Starting entropy temperature of the improvement stage's inner SAC, learned from there
-    (None: SACHParams's default, 1.0)."""
+    (None: SACHParams's default, 1.0; ``"agent"``: each seed's SAC agent's temperature after
+    its last chunk, `agent_final_alpha`)."""
     irl_iterations: int | None = None
     """ML-IRL iterations of the explanation stage (None: the explanation preset's)."""
     irl_objective: str | None = None
@@ -361,14 +362,39 @@ def _run_baseline(env, cfg: PipelineConfig, ccfg: Any, method: str, ts, out_dir:
                       desc=METHOD_LABELS[method], mesh=mesh)[2]
 
 
-def improve_hparams(cfg: PipelineConfig, budgets, seeds: int) -> ImproveHParams:
+def agent_final_alpha(agent_records: list[dict], seed: int, seeds: int) -> np.ndarray:
+    """[seeds] entropy temperature of the SAC agent of each seed ``seed .. seed + seeds - 1`` in
+    its last recorded chunk (the agent's ``metrics.jsonl`` rows). Raises ValueError when a seed
+    has no ``alpha`` record (an agent of another algorithm, or no agent chunk yet)."""
+    last: dict[int, tuple[int, float]] = {}
+    for r in agent_records:
+        if "alpha" in r and r.get("seed") is not None:
+            s, c = int(r["seed"]), int(r.get("chunk", 0))
+            if s not in last or c >= last[s][0]:
+                last[s] = (c, float(r["alpha"]))
+    wanted = range(seed, seed + seeds)
+    missing = [s for s in wanted if s not in last]
+    if missing:
+        raise ValueError(f"improve_init_alpha='agent': no recorded agent temperature for seed(s) "
+                         f"{missing} (only a SAC agent's metrics.jsonl has one); give a number")
+    return np.array([last[s][1] for s in wanted], np.float32)
+
+
+def improve_hparams(cfg: PipelineConfig, budgets, seeds: int,
+                    agent_alpha: Any = None) -> ImproveHParams:
     """The improvement's hyperparameters, one row per seed: ImproveHParams's defaults, the
     per-seed cost budgets ``budgets`` ([seeds] or a scalar), ``cfg.theta_lr`` and
-    ``cfg.improve_init_alpha`` when set."""
+    ``cfg.improve_init_alpha`` when set; for ``improve_init_alpha="agent"`` the inner SAC of
+    each seed starts at ``agent_alpha`` ([seeds], `agent_final_alpha`)."""
     hp = ImproveHParams()
     if cfg.theta_lr is not None:
         hp = hp._replace(theta_lr=cfg.theta_lr)
-    if cfg.improve_init_alpha is not None:
+    if cfg.improve_init_alpha == "agent":
+        if agent_alpha is None:
+            raise ValueError("improve_init_alpha='agent' needs the agents' temperatures "
+                             "(agent_alpha)")
+        hp = hp._replace(sac=hp.sac._replace(init_alpha=np.asarray(agent_alpha, np.float32)))
+    elif cfg.improve_init_alpha is not None:
         hp = hp._replace(sac=hp.sac._replace(init_alpha=cfg.improve_init_alpha))
     hps = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32),
                                                             (seeds,)), hp)
@@ -406,6 +432,8 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
                                                   for e in explanations])
 
     ex0 = explanations[0] if explanations else None
+    agent_alpha = (agent_final_alpha(agent_records, seed, seeds)
+                   if cfg.improve_init_alpha == "agent" else None)
 
     r_hat_apply = scaled_reward_fn(ex0.reward_net) if ex0 is not None else None
 
@@ -428,7 +456,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
             else:
                 ctx = _stack([ImproveContext.from_explanation(e) for e in explanations])
                 b = budgets
-            hps = improve_hparams(cfg, b, seeds)
+            hps = improve_hparams(cfg, b, seeds, agent_alpha)
             method_budgets[method] = np.asarray(b).tolist()
             log(f"[utility_jax] {label} (variant {icfg.variant}): {icfg.sac.total_env_steps} env "
                 f"steps from pi_hat" + (f", budget b = {np.round(b, 4).tolist()}"
@@ -436,7 +464,8 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
                 + (f", theta_lr {float(hps.theta_lr[0]):g}" if icfg.shaped else "")
                 + (f", {icfg.critic_warmup_updates} critic warm-up updates"
                    if icfg.critic_warmup_updates else "")
-                + (f", inner temperature from {float(hps.sac.init_alpha[0]):g}"
+                + (f", inner temperature from "
+                   f"{[round(float(a), 4) for a in hps.sac.init_alpha]}"
                    if cfg.improve_init_alpha is not None else ""))
             timings[method] = run_chunks(
                 jax.jit(jax.vmap(improver.init)),

@@ -22,7 +22,7 @@ import platform
 import sys
 import time
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal, Optional, Union
 
 import numpy as np
 import tyro
@@ -101,9 +101,10 @@ class RunArgs:
     """Critic-only updates (SAC critic, Q_r, Q_c; actor frozen at pi_hat) after the improvement
     stage's pi_hat warm-up collection, before its first actor update (UTILITY and its variants;
     default ImproveConfig.critic_warmup_updates, 0). Kept by --resume."""
-    improve_init_alpha: Optional[float] = None
+    improve_init_alpha: Optional[Union[float, Literal["agent"]]] = None
     """Entropy temperature the inner SAC of UTILITY and its variants starts from, then learns as
-    usual (default SACHParams.init_alpha, 1.0: pi_hat's own temperature in ML-IRL). Kept by
+    usual (default SACHParams.init_alpha, 1.0: pi_hat's own temperature in ML-IRL); "agent":
+    each seed's SAC agent's temperature after its last chunk (SAC agents only). Kept by
     --resume."""
     demo_policy: Literal["deterministic", "stochastic"] = "deterministic"
     """Which policy of the agent is demonstrated to the explanation: deterministic (the one whose
@@ -359,7 +360,11 @@ def main(argv: list[str] | None = None) -> Path:
     if args.critic_warmup_updates is not None and args.critic_warmup_updates < 0:
         raise SystemExit("--critic-warmup-updates must be >= 0 "
                          f"(got {args.critic_warmup_updates})")
-    if args.improve_init_alpha is not None and not args.improve_init_alpha > 0:
+    if args.improve_init_alpha == "agent":
+        if args.agent_algo != "sac":
+            raise SystemExit(f"--improve-init-alpha agent needs a SAC agent: a {args.agent_algo} "
+                             "agent has no temperature to start from; give a number")
+    elif args.improve_init_alpha is not None and not args.improve_init_alpha > 0:
         raise SystemExit(f"--improve-init-alpha must be > 0 (got {args.improve_init_alpha}): "
                          "the temperature is learned in log space")
     cfg.validate()
