@@ -366,18 +366,14 @@ def agent_final_alpha(agent_records: list[dict], seed: int, seeds: int) -> np.nd
     """[seeds] entropy temperature of the SAC agent of each seed ``seed .. seed + seeds - 1`` in
     its last recorded chunk (the agent's ``metrics.jsonl`` rows). Raises ValueError when a seed
     has no ``alpha`` record (an agent of another algorithm, or no agent chunk yet)."""
-    last: dict[int, tuple[int, float]] = {}
-    for r in agent_records:
-        if "alpha" in r and r.get("seed") is not None:
-            s, c = int(r["seed"]), int(r.get("chunk", 0))
-            if s not in last or c >= last[s][0]:
-                last[s] = (c, float(r["alpha"]))
+    last = max((r["chunk"] for r in agent_records), default=None)
+    alpha = {r["seed"]: r["alpha"] for r in agent_records if r["chunk"] == last and "alpha" in r}
     wanted = range(seed, seed + seeds)
-    missing = [s for s in wanted if s not in last]
+    missing = [s for s in wanted if s not in alpha]
     if missing:
         raise ValueError(f"improve_init_alpha='agent': no recorded agent temperature for seed(s) "
                          f"{missing} (only a SAC agent's metrics.jsonl has one); give a number")
-    return np.array([last[s][1] for s in wanted], np.float32)
+    return np.array([alpha[s] for s in wanted], np.float32)
 
 
 def improve_hparams(cfg: PipelineConfig, budgets, seeds: int,
