@@ -4,7 +4,7 @@
 # Every device script sources setup.sh, which installs them there; pass carry [".whl"] to `run`.
 # About 18 MB. mujoco-studio (8.7 MB: the native viewer and Filament renderer), pyopengl and glfw
 # (3.3 MB: OpenGL rendering) stay out, although mujoco lists them: nothing here imports them
-# (session 61 checked MJX walker2d stepping with the three blocked), and the tracked tree plus
+# (session 61, dev CPU: MJX walker2d steps with the three blocked), and the tracked tree plus
 # these wheels must fit the 64 MiB that a device call carries.
 # The versions are the ones the GPU results in docs/RESULTS.md ran with.
 set -euo pipefail
