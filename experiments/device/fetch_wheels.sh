@@ -21,7 +21,8 @@ python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 -
     tyro==1.0.17 docstring-parser==0.18.0 typeguard==4.7.0
 ls .whl | wc -l | xargs echo "wheels in .whl/:"
 du -sh .whl
-tracked=$(git ls-files -z | du -cb --files0-from=- | tail -1 | cut -f1)
+# (a tracked file deleted from the worktree is skipped, not an error after the downloads)
+tracked=$(git ls-files -z | du -cb --files0-from=- 2>/dev/null | tail -1 | cut -f1 || true)
 wheels=$(du -sb .whl | cut -f1)
 echo "a device call carries $(( (tracked + wheels) / 1048576 )) MiB of its 64 MiB" \
      "(tracked files $(( tracked / 1048576 )) MiB, wheels $(( wheels / 1048576 )) MiB)"
