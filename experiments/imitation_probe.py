@@ -1,7 +1,8 @@
 """How well ML-IRL's pi_hat imitates an agent, for variants of the ML-IRL budget (issue 4).
 
-Loads seed 0 of a trained agent from a ``python -m utility_jax.run`` run directory (or seed
-``--agent-seed`` of the agent actors that a bundle carries, ``--bundle``: ``utility_jax.portable``),
+Loads seed 0 of a trained SAC agent from a ``python -m utility_jax.run`` run directory (or seed
+``--agent-seed`` of the agent actors that a bundle carries, ``--bundle``: ``utility_jax.portable``;
+SAC, PPO or TD3, the algorithm its run trained),
 collects m demonstrations with it (deterministic black box), then for each variant runs only
 ML-IRL (no
 Monte-Carlo stage) and records the imitation metrics of ``MLIRL.imitation_metrics``: pi_hat's
@@ -107,9 +108,10 @@ def main(argv=None) -> dict:
     from explain_throughput import load_agent_run
     from imitation_budget import falls
 
+    from utility_jax.agents.algos import policy_fn
     from utility_jax.envs import make_env
     from utility_jax.explain import explain_preset
-    from utility_jax.explain.demos import black_box, collect_demos, sac_policy_fn
+    from utility_jax.explain.demos import black_box, collect_demos
     from utility_jax.explain.irl import MLIRL, IRLHParams
     from utility_jax.report.metrics import git_commit
 
@@ -117,7 +119,7 @@ def main(argv=None) -> dict:
         from utility_jax.portable import BundleError, bundle_actors
 
         try:
-            env, sac, actors, saved = bundle_actors(a.bundle)
+            env, base_agent, actors, saved = bundle_actors(a.bundle)
         except BundleError as e:
             raise SystemExit(f"imitation_probe: {e}") from None
         first = int(saved.get("seed", 0))
@@ -132,9 +134,9 @@ def main(argv=None) -> dict:
                              "directory's seed 0 demonstrates)")
         saved = json.loads((a.agent_run / "config.json").read_text())
         env = make_env(saved["task"], delay=saved["delay"], episode_length=saved["episode_length"])
-        sac, actor = load_agent_run(a.agent_run, env)
+        base_agent, actor = load_agent_run(a.agent_run, env)
         agent_seed = 0
-    agent = black_box(sac_policy_fn(sac.nets, deterministic=not a.stochastic_demos), actor)
+    agent = black_box(policy_fn(base_agent, deterministic=not a.stochastic_demos), actor)
     k_demo, k_irl, k_eval = jax.random.split(jax.random.PRNGKey(a.seed), 3)
     demos = jax.jit(lambda k: collect_demos(env, agent, k, a.num_demos))(k_demo)
     base = explain_preset(a.preset).irl
@@ -143,6 +145,7 @@ def main(argv=None) -> dict:
            "episode_length": saved["episode_length"], "num_demos": a.num_demos,
            "preset": a.preset, "seed": a.seed, "commit": git_commit(),
            "stochastic_demos": a.stochastic_demos,
+           "agent_algo": saved.get("agent_algo", "sac"),
            "device": jax.devices()[0].device_kind, "variants": {}}
     same = ("agent_run", "agent_seed", "task", "num_demos", "preset", "seed", "stochastic_demos")
     if a.out.exists():

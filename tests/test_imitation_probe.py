@@ -64,3 +64,27 @@ def test_curves_refuse_a_file_without_curves(tmp_path):
     old = {"task": "hopper", "variants": {"base": {"pi_hat_return": 1.0}}}  # before session 55
     with pytest.raises(ValueError, match="no variant in this file has ML-IRL's curve"):
         curves.summary_rows(old)
+
+
+def test_a_ppo_agents_bundle_demonstrates_that_agents_deterministic_policy(tmp_path):
+    """--bundle of a PPO agent (Table 4): D is the PPO actor's deterministic policy, tanh(loc),
+    not a SAC policy read from the same leaves; the record says the agent's algorithm."""
+    import jax
+    import numpy as np
+
+    from utility_jax import portable
+    from utility_jax.agents.algos import policy_fn
+    from utility_jax.explain.demos import black_box, collect_demos
+
+    d = run.main(TINY_AGENT + ["--agent-algo", "ppo", "--out", str(tmp_path), "--name", "p"])
+    bundle = portable.export_bundle(d, tmp_path / "p.tgz", agent_only=True)
+    res = load_experiment("imitation_probe").main(
+        ["--bundle", str(bundle), "--preset", "tiny", "--num-demos", "2", "--variants", "base",
+         "--out", str(tmp_path / "p.json")])
+    assert res["agent_algo"] == "ppo"
+    env, agent, actors, _ = portable.bundle_actors(bundle)
+    actor = jax.tree_util.tree_map(lambda x: x[0], actors)
+    k_demo = jax.random.split(jax.random.PRNGKey(0), 3)[0]
+    demos = collect_demos(env, black_box(policy_fn(agent, deterministic=True), actor), k_demo, 2)
+    assert res["variants"]["base"]["agent_return"] == pytest.approx(
+        float(np.mean(demos.returns())), rel=1e-5)
