@@ -53,6 +53,9 @@ VARIANTS = {
     # MuJoCo configs: 1e-4), along which the separation of D and the learner grows (session 56).
     "lr1e-4_it120": {"reward_lr": 1e-4, "iterations": 120},
     "lr3e-4_it120": {"reward_lr": 3e-4, "iterations": 120},
+    # Both steps that lifted pi_hat on delayed ant's PPO agent (session 62, CPU): a cooler
+    # fixed temperature and the smaller reward step over the longer budget.
+    "lr1e-4_alpha03_it120": {"reward_lr": 1e-4, "alpha": 0.3, "iterations": 120},
     # r_hat = 0 at the start (IRLHParams.reward_init_scale = 0): at 1e-4 the random init's
     # ranking of the learner above D took 57-74 iterations to undo on three GPU seeds (session 57).
     "lr1e-4_zero_it120": {"reward_lr": 1e-4, "reward_init_scale": 0.0, "iterations": 120},

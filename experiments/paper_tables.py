@@ -51,7 +51,7 @@ import numpy as np
 PAPER_OUT = Path("results/paper")
 """Where the paper tables' records are kept (``--out``'s default): runs at the defaults only."""
 PROBE_OPTIONS = ("theta_lr", "critic_warmup_updates", "improve_init_alpha", "irl_iterations",
-                 "irl_objective", "irl_reward_lr", "irl_reward_init_scale")
+                 "irl_objective", "irl_reward_lr", "irl_reward_init_scale", "irl_alpha")
 """`utility_jax.run` options that a record keeps (None: the default). A record with one set is a
 probe's, for a results folder of its own: `merge` refuses it into `PAPER_OUT`."""
 
@@ -148,10 +148,11 @@ def setting_of(config: dict) -> str | None:
                  if v == (config["delay"], config["episode_length"])), None)
 
 
-def bundle_cell(bundle: Path) -> tuple[str, str, int]:
-    """(task, setting, seeds) of the cell whose run made ``bundle``, for
-    experiments/device/from_bundle.sh. Raises BundleError when the bundle is unreadable or its
-    run is of no paper setting (its records would fit no table)."""
+def bundle_cell(bundle: Path) -> tuple[str, str, int, str]:
+    """(task, setting, seeds, agent algorithm) of the cell whose run made ``bundle``, for
+    experiments/device/from_bundle.sh (a PPO or TD3 agent's probe goes to Table 4's or 5's
+    results file). Raises BundleError when the bundle is unreadable or its run is of no paper
+    setting (its records would fit no table)."""
     from utility_jax.portable import BundleError, read_bundle
 
     c = read_bundle(bundle)["config"]
@@ -161,7 +162,7 @@ def bundle_cell(bundle: Path) -> tuple[str, str, int]:
                           f"{c['episode_length']}, which is none of the paper settings "
                           f"({', '.join(SETTINGS)}): run it with `python -m utility_jax.run "
                           "--from-bundle` instead")
-    return c["task"], setting, int(c["seeds"])
+    return c["task"], setting, int(c["seeds"]), c.get("agent_algo", "sac")
 
 
 def merge_bundle_records(bundle: Path, out: Path) -> int:

@@ -232,12 +232,13 @@ def test_export_refuses_a_run_without_its_explanation_or_agent(source, tmp_path)
         portable.main(["show", str(tmp_path / "b.tgz")])
 
 
-def _bundle_with_records(path: Path, records: list[dict], delay: int = 20) -> Path:
+def _bundle_with_records(path: Path, records: list[dict], delay: int = 20, **config) -> Path:
     """A bundle holding only its bundle.json (what read_bundle and the records need)."""
     meta = {"format": portable.FORMAT, "version": portable.VERSION, "source": "cell",
             "paper_run_id": "cell-1", "created": "now", "explanation_metrics": {},
             "records": records, "config": {"task": "hopper", "delay": delay,
-                                           "episode_length": 100, "seeds": 2, "preset": "gpu"}}
+                                           "episode_length": 100, "seeds": 2, "preset": "gpu",
+                                           **config}}
     with tarfile.open(path, "w:gz") as tar:
         data = json.dumps(meta).encode()
         info = tarfile.TarInfo("bundle.json")
@@ -288,7 +289,9 @@ def _from_bundle_sh(bundle: Path | None, *args: str) -> subprocess.CompletedProc
 
 def test_from_bundle_sh_reads_the_cell_of_its_bundle_or_stops_before_running(tmp_path):
     good = _bundle_with_records(tmp_path / "good.tgz", [])
-    assert paper_tables.bundle_cell(good) == ("hopper", "delayed", 2)
+    assert paper_tables.bundle_cell(good) == ("hopper", "delayed", 2, "sac")
+    ppo = _bundle_with_records(tmp_path / "ppo.tgz", [], agent_algo="ppo")  # Table 4's cell
+    assert paper_tables.bundle_cell(ppo) == ("hopper", "delayed", 2, "ppo")
     other = _bundle_with_records(tmp_path / "other.tgz", [], delay=5)
     with pytest.raises(portable.BundleError, match="none of the paper settings"):
         paper_tables.bundle_cell(other)

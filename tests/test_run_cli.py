@@ -255,7 +255,8 @@ def test_irl_options_set_ml_irl_and_a_resume_cannot_change_them(tmp_path):
     """--irl-iterations N: the explanation runs N ML-IRL iterations (tiny preset: 3 by default,
     each 4 envs x 10 vector steps after 32 warm-up steps); --irl-objective episode is the
     explanation's IRLConfig.objective, --irl-reward-lr its reward network's Adam step,
-    --irl-reward-init-scale the factor on its initial output layer; config.json keeps them,
+    --irl-reward-init-scale the factor on its initial output layer, --irl-alpha its inner SAC's
+    fixed temperature; config.json keeps them,
     and a resume that gives another value is refused (the explanations were made with
     these)."""
     with pytest.raises(SystemExit, match="--irl-iterations must be >= 1"):
@@ -265,12 +266,15 @@ def test_irl_options_set_ml_irl_and_a_resume_cannot_change_them(tmp_path):
     with pytest.raises(SystemExit, match="--irl-reward-init-scale must be >= 0"):
         run.main(PIPE + ["--out", str(tmp_path), "--name", "bad", "--irl-reward-init-scale",
                          "-1"])
+    with pytest.raises(SystemExit, match="--irl-alpha must be > 0"):
+        run.main(PIPE + ["--out", str(tmp_path), "--name", "bad", "--irl-alpha", "0"])
     with pytest.raises(SystemExit):
         run.main(PIPE + ["--out", str(tmp_path), "--name", "bad", "--irl-objective", "sum"])
     assert not (tmp_path / "bad").exists()
     d = run.main(PIPE + ["--out", str(tmp_path), "--name", "it2", "--methods", "constraint-only",
                          "--irl-iterations", "2", "--irl-objective", "episode",
-                         "--irl-reward-lr", "3e-4", "--irl-reward-init-scale", "0"])
+                         "--irl-reward-lr", "3e-4", "--irl-reward-init-scale", "0",
+                         "--irl-alpha", "0.3"])
     cfg = json.loads((d / "config.json").read_text())
     assert cfg["irl_iterations"] == 2 and cfg["irl_objective"] == "episode"
     assert cfg["irl_reward_lr"] == 3e-4 and cfg["irl_reward_init_scale"] == 0.0
@@ -279,6 +283,10 @@ def test_irl_options_set_ml_irl_and_a_resume_cannot_change_them(tmp_path):
     assert ex["config"]["hparams"]["irl"]["reward_lr"] == pytest.approx(3e-4)
     assert ex["config"]["hparams"]["irl"]["reward_weight_decay"] == pytest.approx(1e-3)
     assert ex["config"]["hparams"]["irl"]["reward_init_scale"] == 0.0
+    # --irl-alpha: ML-IRL's inner SAC at that fixed temperature (alpha_lr stays 0).
+    assert cfg["irl_alpha"] == 0.3
+    assert ex["config"]["hparams"]["irl"]["sac"]["init_alpha"] == pytest.approx(0.3)
+    assert ex["config"]["hparams"]["irl"]["sac"]["alpha_lr"] == 0.0
     ex = ex["metrics"]
     assert ex["irl_iterations"] == 2 and ex["irl_env_steps"] == 32 + 2 * 4 * 10
     rows = (d / "explain" / "seed0" / "irl_metrics.jsonl").read_text().splitlines()
@@ -291,6 +299,8 @@ def test_irl_options_set_ml_irl_and_a_resume_cannot_change_them(tmp_path):
         run.main(["--resume", str(d), "--no-progress", "--irl-reward-lr", "1e-3"])
     with pytest.raises(RunDirError, match="irl_reward_init_scale=0.0, not 1.0"):
         run.main(["--resume", str(d), "--no-progress", "--irl-reward-init-scale", "1"])
+    with pytest.raises(RunDirError, match="irl_alpha=0.3, not 1.0"):
+        run.main(["--resume", str(d), "--no-progress", "--irl-alpha", "1"])
 
 
 @pytest.mark.slow

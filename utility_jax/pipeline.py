@@ -162,6 +162,8 @@ class PipelineConfig:
     irl_reward_init_scale: float | None = None
     """Factor on ML-IRL's reward network's initial output layer (None: IRLHParams's default, 1;
     0: r_hat = 0 at the start)."""
+    irl_alpha: float | None = None
+    """Fixed temperature of ML-IRL's inner SAC (None: IRLHParams's default, 1.0)."""
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -234,13 +236,17 @@ def continued_config(agent_cfg: Any, improve_cfg: ImproveConfig) -> Any:
 
 
 def explain_hparams(cfg: PipelineConfig):
-    """The explanation stage's ExplainHParams: the defaults, with ``cfg.irl_reward_lr`` and
-    ``cfg.irl_reward_init_scale`` where given."""
+    """The explanation stage's ExplainHParams: the defaults, with ``cfg.irl_reward_lr``,
+    ``cfg.irl_reward_init_scale`` and ``cfg.irl_alpha`` (the inner SAC's fixed temperature)
+    where given."""
     from utility_jax.explain import ExplainHParams
 
     hp = ExplainHParams()
     given = {"reward_lr": cfg.irl_reward_lr, "reward_init_scale": cfg.irl_reward_init_scale}
-    return hp._replace(irl=hp.irl._replace(**{k: v for k, v in given.items() if v is not None}))
+    irl = hp.irl._replace(**{k: v for k, v in given.items() if v is not None})
+    if cfg.irl_alpha is not None:  # alpha_lr stays 0: a fixed temperature, as ML-IRL's default
+        irl = irl._replace(sac=irl.sac._replace(init_alpha=float(cfg.irl_alpha)))
+    return hp._replace(irl=irl)
 
 
 def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: int, seeds: int,

@@ -131,6 +131,12 @@ class RunArgs:
     IRLHParams.reward_init_scale, 1: flax's init; 0: r_hat = 0 at the start, so the random init
     ranks no pair above D's: docs/explain.md, "Terminations"). Kept by --resume and a run from a
     bundle (the explanation was made with it)."""
+    irl_alpha: Optional[float] = None
+    """Fixed entropy temperature of ML-IRL's inner SAC, so of pi_hat (default
+    IRLHParams.sac.init_alpha, 1: the likelihood of the soft-optimal policy at temperature 1;
+    lower: a more deterministic pi_hat for the same r_hat). The improvement stage still starts
+    at --improve-init-alpha's value: give both to start it at pi_hat's temperature. Kept by
+    --resume and a run from a bundle (the explanation was made with it)."""
     agent_only: bool = False
     """Run only the agent and evaluate stages. A resumed --agent-only run stays one unless
     --no-agent-only is given, which goes on to the explanation and improvement stages."""
@@ -196,7 +202,8 @@ def _check_resume(run_dir: Path, args: RunArgs) -> dict:
     return saved
 
 
-ML_IRL_FIELDS = ("irl_iterations", "irl_objective", "irl_reward_lr", "irl_reward_init_scale")
+ML_IRL_FIELDS = ("irl_iterations", "irl_objective", "irl_reward_lr", "irl_reward_init_scale",
+                 "irl_alpha")
 """The RunArgs fields that set ML-IRL (None: the preset's): kept by --resume, which refuses
 another value (the explanations were made with them)."""
 BUNDLE_FIELDS = ("task", "delay", "episode_length", "seeds", "seed", "agent_algo", "preset",
@@ -355,6 +362,8 @@ def main(argv: list[str] | None = None) -> Path:
     if args.irl_reward_init_scale is not None and not args.irl_reward_init_scale >= 0:
         raise SystemExit("--irl-reward-init-scale must be >= 0 (got "
                          f"{args.irl_reward_init_scale}); 0 starts r_hat at 0")
+    if args.irl_alpha is not None and not args.irl_alpha > 0:
+        raise SystemExit(f"--irl-alpha must be > 0 (got {args.irl_alpha})")
     if args.theta_lr is not None and not args.theta_lr >= 0:
         raise SystemExit(f"--theta-lr must be >= 0 (got {args.theta_lr}); 0 freezes the shaping")
     if args.critic_warmup_updates is not None and args.critic_warmup_updates < 0:
@@ -513,7 +522,8 @@ def main(argv: list[str] | None = None) -> Path:
                           irl_iterations=args.irl_iterations,
                           irl_objective=args.irl_objective,
                           irl_reward_lr=args.irl_reward_lr,
-                          irl_reward_init_scale=args.irl_reward_init_scale)
+                          irl_reward_init_scale=args.irl_reward_init_scale,
+                          irl_alpha=args.irl_alpha)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,
                           progress=args.progress, checkpoint_every=args.checkpoint_every,
                           mesh=mesh)
