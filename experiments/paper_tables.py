@@ -754,11 +754,75 @@ def start_table(out: Path) -> list[str]:
     return lines + [""]
 
 
-def render(out: Path) -> str:
+STEP_COST_GLOBS = ("results/bench/improve_step_cost*.json", "results/gpu_*/improve_step_cost*.json")
+"""Where `benchmarks/improve_step_cost.py` records are kept (relative to the repository root);
+`render` of ``PAPER_OUT`` adds them as Table 10's steady costs."""
+
+STEP_COST_METHODS = (("utility", "UTILITY"), ("rice", "RICE"), ("sil", "SIL"), ("lir", "LIR"))
+"""The methods of a step-cost record rendered, in order, beside SAC continued (the reference)."""
+
+
+def step_cost_table(paths: list[Path]) -> list[str]:
+    """Markdown lines of Table 10's steady costs from `benchmarks/improve_step_cost.py` records
+    (each method alone on the device, compile excluded): per record, each method's median chunk
+    time per env step as a ratio to SAC continued's in the same program, and RICE's explanation
+    (its init, compiled) in SAC continued's chunks. Records from before the per-method table
+    carry UTILITY's ratio only; a partial record says how many chunks it timed. [] for none."""
+    rows = []
+    for f in sorted(paths):
+        d = json.loads(Path(f).read_text())
+        if "task" not in d:
+            continue
+        per = d.get("methods") or {}
+        cells = {}
+        for m, label in STEP_COST_METHODS:
+            r = per.get(m) or {}
+            ratio = r.get("steady_ratio_vs_sac_continued")
+            if ratio is None and m == "utility":
+                ratio = d.get("steady_ratio_utility_vs_sac_continued")
+            if ratio is not None:
+                cells[label] = f"{ratio:.2f}x"
+        if not cells:
+            continue
+        rice, sac = per.get("rice") or {}, per.get("sac") or {}
+        expl = "—"
+        if rice.get("init_s") and sac.get("chunk_median_s"):
+            expl = (f"{rice['init_s']:.1f} s ({rice['init_s'] / sac['chunk_median_s']:.1f} "
+                    "SAC chunks)")
+        done, want = d.get("timed_chunks_done"), d.get("timed_chunks")
+        chunks = f"{done if done is not None else want} of {want}"
+        if d.get("partial"):
+            chunks += " (partial)"
+        rows.append((d["task"], str(d.get("device", "?")), d.get("seeds"),
+                     str(d.get("commit", "?")), chunks, cells, expl,
+                     "/".join(Path(f).parts[-2:])))
+    if not rows:
+        return []
+    cols = [label for _, label in STEP_COST_METHODS if any(label in r[5] for r in rows)]
+    lines = ["### Table 10, steady cost per env step (`benchmarks/improve_step_cost.py`: each "
+             "method's median chunk / SAC continued's in the same program, every method alone "
+             "on the device, compile excluded; delay 20, T = 100, gpu preset)", "",
+             "| task | device | seeds | commit | timed chunks | " + " | ".join(cols)
+             + " | RICE's explanation (init) | record |", "|---" * (len(cols) + 7) + "|"]
+    for task, dev, seeds, commit, chunks, cells, expl, name in rows:
+        lines.append(f"| {task} | {dev} | {seeds} | {commit} | {chunks} | "
+                     + " | ".join(cells.get(c, "—") for c in cols) + f" | {expl} | {name} |")
+    return lines + [""]
+
+
+def step_cost_paths(root: Path | None = None) -> list[Path]:
+    """Every step-cost record under ``root`` (default: the repository's root;
+    `STEP_COST_GLOBS`)."""
+    root = Path(__file__).resolve().parents[1] if root is None else Path(root)
+    return sorted({q for g in STEP_COST_GLOBS for q in root.glob(g)})
+
+
+def render(out: Path, step_costs: list[Path] | None = None) -> str:
     """Markdown of every table with data under ``out`` (each cell: see `cell_text`; every method
     is compared with the agent and SAC continued of its own run, paired by seed). Under each of
     our rows, the paper's row of the same task where its text has one (`paper_row`; it used gym
-    MuJoCo, so compare its changes over its agent, not absolute returns)."""
+    MuJoCo, so compare its changes over its agent, not absolute returns). ``step_costs``:
+    `benchmarks/improve_step_cost.py` records rendered after Table 10 (`step_cost_table`)."""
     from utility_jax.pipeline import METHOD_LABELS, UTILITY_VARIANTS
 
     utility_columns = {METHOD_LABELS[m] for m in UTILITY_VARIANTS}
@@ -828,6 +892,7 @@ def render(out: Path) -> str:
                   "| setting, task | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
         lines += [f"| {n} | " + " | ".join(r.get(c, "—") for c in cols) + " |" for n, r in rows]
         lines.append("")
+    lines += step_cost_table(step_costs or [])
     lines += start_table(out)
     return "\n".join(lines)
 
@@ -885,7 +950,7 @@ def main(argv: list[str] | None = None) -> None:
     if a.add_explanations:
         add_explanations(a.out, a.add_explanations)
     if a.render or a.merge or a.add_explanations or a.bundle_records:
-        md = render(a.out)
+        md = render(a.out, step_cost_paths() if is_paper_out(a.out) else None)
         print(md)
         (a.out / "tables.md").write_text(md)
         return

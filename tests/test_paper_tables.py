@@ -643,3 +643,43 @@ def test_jobs_stops_when_the_first_method_fails_before_the_agent_exists(tmp_path
                  str(work), "--name", "cell", "--keep", "--jobs", "3", "--methods", "sac",
                  "rice", "sil"])
     assert world["starts"] == ["sac"]
+
+
+def test_table10_step_costs_render_each_methods_ratio_and_ricess_explanation(tmp_path):
+    """Step-cost records (benchmarks/improve_step_cost.py) become Table 10's steady rows: a
+    per-method record gives every method's ratio and RICE's init in SAC chunks, a record from
+    before the per-method table gives UTILITY's ratio alone, a partial one says so, and a file
+    without a task is skipped."""
+    pt = load_experiment("paper_tables")
+    new = {"task": "hopper", "device": "H100", "seeds": 5, "commit": "abc1234",
+           "timed_chunks": 4, "timed_chunks_done": 4, "partial": False,
+           "steady_ratio_utility_vs_sac_continued": 1.1,
+           "methods": {"sac": {"chunk_median_s": 2.0, "steady_ratio_vs_sac_continued": 1.0},
+                       "utility": {"steady_ratio_vs_sac_continued": 1.1},
+                       "rice": {"steady_ratio_vs_sac_continued": 1.25, "init_s": 30.0},
+                       "lir": {"steady_ratio_vs_sac_continued": 1.5}}}
+    old = {"task": "ant", "device": "H200", "seeds": 3, "commit": "c9d64af", "timed_chunks": 4,
+           "steady_ratio_utility_vs_sac_continued": 1.2877}
+    part = dict(old, task="walker2d", partial=True, timed_chunks_done=2)
+    for name, rec in (("a_new.json", new), ("b_old.json", old), ("c_part.json", part),
+                      ("d_other.json", {"rows": []})):
+        (tmp_path / name).write_text(json.dumps(rec))
+    lines = pt.step_cost_table(sorted(tmp_path.glob("*.json")))
+    header = next(x for x in lines if x.startswith("| task"))
+    assert header.split(" | ")[5:9] == ["UTILITY", "RICE", "LIR", "RICE's explanation (init)"]
+    rows = [x for x in lines if x.startswith("| ") and not x.startswith("| task")]
+    assert len(rows) == 3
+    assert "| 4 of 4 | 1.10x | 1.25x | 1.50x | 30.0 s (15.0 SAC chunks) |" in rows[0]
+    assert "| 1.29x | — | — | — |" in rows[1]
+    assert "2 of 4 (partial)" in rows[2]
+    assert pt.step_cost_table([]) == []
+    assert pt.step_cost_table([tmp_path / "d_other.json"]) == []
+
+
+def test_the_paper_folder_renders_the_repositorys_step_cost_records():
+    """`render` of the paper folder finds the committed step-cost records (at least hopper's
+    0.88x of session 49)."""
+    pt = load_experiment("paper_tables")
+    paths = pt.step_cost_paths()
+    assert any(p.name == "improve_step_cost_hopper_h100_s49.json" for p in paths)
+    assert "0.88x" in "\n".join(pt.step_cost_table(paths))
