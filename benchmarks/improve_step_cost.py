@@ -91,10 +91,11 @@ def _write(out: Path, res: dict, times: dict[str, list], last: dict[str, Any], *
                 res[f"{prefix}_chunk_median_s"] = per[name]["chunk_median_s"]
                 res[f"{prefix}_env_steps_per_s"] = per[name]["env_steps_per_s"]
     if times.get("utility") and ref:
-        res["steady_ratio_utility_vs_sac_continued"] = per["utility"]["steady_ratio_vs_sac_continued"]
-        res["ratio_per_chunk"] = per["utility"]["ratio_per_chunk"]
+        u = per["utility"]
+        res["steady_ratio_utility_vs_sac_continued"] = u["steady_ratio_vs_sac_continued"]
+        res["ratio_per_chunk"] = u["ratio_per_chunk"]
         if "utility" in last:
-            res["utility_eval_return_last"] = per["utility"]["eval_return_last"]
+            res["utility_eval_return_last"] = u["eval_return_last"]
     tmp = out.with_suffix(".tmp")
     tmp.write_text(json.dumps(res, indent=1))
     tmp.replace(out)

@@ -754,7 +754,8 @@ def start_table(out: Path) -> list[str]:
     return lines + [""]
 
 
-STEP_COST_GLOBS = ("results/bench/improve_step_cost*.json", "results/gpu_*/improve_step_cost*.json")
+STEP_COST_GLOBS = ("results/bench/improve_step_cost*.json",
+                   "results/gpu_*/improve_step_cost*.json")
 """Where `benchmarks/improve_step_cost.py` records are kept (relative to the repository root);
 `render` of ``PAPER_OUT`` adds them as Table 10's steady costs."""
 
