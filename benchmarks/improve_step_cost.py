@@ -131,8 +131,15 @@ def _methods(args, env, preset: str, n: int) -> tuple[list[Timed], int]:
     s_chunk = jax.jit(jax.vmap(lambda s, h: sac.chunk(s, h, None)), donate_argnums=(0,))
     steps = ccfg.steps_per_chunk * ccfg.num_envs
     out = [Timed("sac", lambda: s_init(keys, hp_sac), lambda st: s_chunk(st, hp_sac))]
+    # the agent's state: UTILITY's pi_hat is its actor, the baselines fine-tune it (built by the
+    # same compiled init). Each method gets copies: jit may forward an unchanged input to its
+    # output, and a donating chunk would then delete the agent's own buffers.
+    agent = s_init(keys, hp_sac) if set(args.methods) - {"sac"} else None
+
+    def agent_copy():
+        return jax.tree_util.tree_map(jnp.copy, agent)
     if "utility" in args.methods:
-        # UTILITY's context: pi_hat = a fresh SAC actor; a real r_hat net and a real cost (K = 10)
+        # UTILITY's context: pi_hat = the agent's actor; a real r_hat net and a real cost (K = 10)
         net = RewardNet((64, 64), 10.0)
         kk = jax.random.split(jax.random.PRNGKey(5), 4)
         rp = RewardParams(net.init(kk[0], jnp.zeros((1, O)), jnp.zeros((1, A))), jnp.zeros(O),
@@ -143,8 +150,7 @@ def _methods(args, env, preset: str, n: int) -> tuple[list[Timed], int]:
                          jax.random.uniform(kk[3], (1000, A), minval=-1, maxval=1), jnp.ones(1000))
         one = ImproveContext(None, (rp, RewardScale(jnp.float32(1.0), jnp.float32(0.0))), cost)
         ctx = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), one)
-        actor = jax.jit(jax.vmap(sac.init))(keys, hp_sac).params.actor
-        ctx = ctx._replace(actor=actor)
+        ctx = ctx._replace(actor=agent_copy().params.actor)
         imp = Improver(icfg, env, scaled_reward_fn(net), cost_fn)
         hps = sweep_hparams(ImproveHParams(budget=0.5), n)
         u_init = jax.jit(jax.vmap(imp.init))
@@ -159,7 +165,6 @@ def _methods(args, env, preset: str, n: int) -> tuple[list[Timed], int]:
 
         budget = BudgetConfig(env_steps=ccfg.num_chunks * ccfg.steps_per_env_chunk, sac=ccfg)
         assert budget.steps_per_env_chunk == steps, (budget.steps_per_env_chunk, steps)
-        agent = s_init(keys, hp_sac)  # the agent's state every baseline starts from
         bkeys = seed_keys(1, n)
         for name in baselines:
             b = make_improver(name, env, budget, method_config(name, preset, budget.algo))
@@ -167,7 +172,8 @@ def _methods(args, env, preset: str, n: int) -> tuple[list[Timed], int]:
             b_init = jax.jit(jax.vmap(lambda k, h, a, b=b, mhp=mhp: b.init(a, k, h, mhp)[0]))
             b_chunk = jax.jit(jax.vmap(lambda st, h, b=b, mhp=mhp: b.chunk(st, h, mhp)),
                               donate_argnums=(0,))
-            out.append(Timed(name, lambda b_init=b_init, bhp=bhp: b_init(bkeys, bhp, agent),
+            out.append(Timed(name,
+                             lambda b_init=b_init, bhp=bhp: b_init(bkeys, bhp, agent_copy()),
                              lambda st, b_chunk=b_chunk, bhp=bhp: b_chunk(st, bhp)))
     order = list(METHOD_LABELS)
     return sorted(out, key=lambda m: order.index(m.name)), steps
