@@ -56,6 +56,11 @@ VARIANTS = {
     # Both steps that lifted pi_hat on delayed ant's PPO agent (session 62, CPU): a cooler
     # fixed temperature and the smaller reward step over the longer budget.
     "lr1e-4_alpha03_it120": {"reward_lr": 1e-4, "alpha": 0.3, "iterations": 120},
+    # A temperature near where the agents' own SAC climbed on halfcheetah (below 0.05 from
+    # 419,840 env steps, session 63), over the longer budget.
+    "alpha01_it120": {"alpha": 0.1, "iterations": 120},
+    "alpha003_it120": {"alpha": 0.03, "iterations": 120},
+    "alpha003": {"alpha": 0.03},
     # r_hat = 0 at the start (IRLHParams.reward_init_scale = 0): at 1e-4 the random init's
     # ranking of the learner above D took 57-74 iterations to undo on three GPU seeds (session 57).
     "lr1e-4_zero_it120": {"reward_lr": 1e-4, "reward_init_scale": 0.0, "iterations": 120},
