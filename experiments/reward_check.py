@@ -70,6 +70,18 @@ def main(argv=None) -> dict:
     res = {"bundle": str(a.bundle), "task": cfg["task"], "delay": cfg["delay"],
            "episode_length": cfg["episode_length"], "episodes": a.episodes, "seed": a.seed,
            "commit": git_commit(), "seeds": {}}
+    def rollouts(actor, ex, k_d, k_p):
+        """[(valid, r, r_hat on r's scale)] on D's episodes (the agent's deterministic policy)
+        and on pi_hat's (deterministic): one program for every seed (actor and explanation
+        are its arguments)."""
+        agent = black_box(policy_fn(agent_net, deterministic=True), actor)
+        out = []
+        for pol, k in ((agent, k_d), (ex.pi_hat(deterministic=True), k_p)):
+            d = collect_demos(env, pol, k, a.episodes, keep_states=False)
+            out.append((d.valid, d.dense_reward, ex.r_hat_scaled(d.obs, d.action)))
+        return out
+
+    roll = jax.jit(rollouts)
     with tempfile.TemporaryDirectory() as tmp:
         try:
             import_bundle(a.bundle, Path(tmp), cfg)
@@ -78,16 +90,12 @@ def main(argv=None) -> dict:
         for i in range(seeds):
             ex = load_explanation(Path(tmp) / "explain" / f"seed{first + i}", env, ecfg)
             actor = jax.tree_util.tree_map(lambda x, i=i: x[i], actors)
-            agent = black_box(policy_fn(agent_net, deterministic=True), actor)
             k_d, k_p = jax.random.split(jax.random.PRNGKey(a.seed + i))
+            # metrics are a static field that differs per seed: dropped, so nothing retraces
             sides = []
-            for pol, k in ((agent, k_d), (ex.pi_hat(deterministic=True), k_p)):
-                d = jax.jit(lambda k, pol=pol: collect_demos(env, pol, k, a.episodes,
-                                                             keep_states=False))(k)
-                valid = np.asarray(d.valid, bool).ravel()
-                r = np.asarray(d.dense_reward).ravel()[valid]
-                rh = np.asarray(jax.jit(ex.r_hat_scaled)(d.obs, d.action)).ravel()[valid]
-                sides += [r, rh]
+            for valid, r, rh in jax.device_get(roll(actor, ex.replace(metrics={}), k_d, k_p)):
+                valid = np.asarray(valid, bool).ravel()
+                sides += [np.asarray(r).ravel()[valid], np.asarray(rh).ravel()[valid]]
             st = reward_stats(*sides)
             st["return_demos"] = float(np.sum(sides[0]) / a.episodes)
             st["return_pi_hat"] = float(np.sum(sides[2]) / a.episodes)
