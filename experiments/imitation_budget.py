@@ -34,11 +34,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tarfile
 import tempfile
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling scripts, when imported
+from archive import resolve  # noqa: E402
 
 READ = ("config.json", "metrics.jsonl", "explanation.json", "irl_metrics.jsonl", "paper_run_id")
 """The files read from an archive (the run folders also hold links and checkpoints)."""
@@ -271,14 +275,16 @@ def find_runs(root: Path) -> list[Path]:
 
 def unpacked(sources: list[Path], tmp: Path, script: str):
     """(source, folder) per source: a folder as it is, a runs.tgz with its files of `READ`
-    unpacked under ``tmp``. SystemExit naming ``script`` for a source that does not exist."""
+    unpacked under ``tmp`` (an archived one from its restored copy, ``experiments/archive.py``).
+    SystemExit naming ``script`` for a source that does not exist."""
     for i, src in enumerate(sources):
-        if not src.exists():
+        real = resolve(src)
+        if not real.exists():
             raise SystemExit(f"{script}: {src} does not exist")
-        root = src
-        if src.is_file():
+        root = real
+        if real.is_file():
             root = tmp / str(i)
-            with tarfile.open(src) as tf:
+            with tarfile.open(real) as tf:
                 keep = [m for m in tf.getmembers() if m.isfile() and Path(m.name).name in READ]
                 tf.extractall(root, members=keep, filter="data")
         yield src, root

@@ -30,11 +30,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tarfile
 import tempfile
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling scripts, when imported
+from archive import resolve  # noqa: E402
 
 SHAPED = ("utility", "shaping-only", "shaping-no-diff")
 """The variants whose reward is r_theta (``--methods`` names of paper_tables.py)."""
@@ -60,7 +64,9 @@ def read_metrics(path: Path) -> dict[tuple[int, int], dict]:
 def unpack_runs(src: Path, dest: Path, names: tuple[str, ...]) -> Path:
     """The folder of runs that ``src`` is: ``src`` itself, or for a runs.tgz the folder ``dest``
     into which its regular files named one of ``names`` are unpacked (only what is read: the
-    lanes also hold links to the shared agent, which a safe extraction refuses)."""
+    lanes also hold links to the shared agent, which a safe extraction refuses). An archived
+    ``src`` (``experiments/archive.py``) is read from its restored copy."""
+    src = resolve(src)
     if not src.is_file():
         return src
     with tarfile.open(src) as tf:
@@ -75,7 +81,7 @@ def unpack_sources(sources: list[Path], tmp: Path, names: tuple[str, ...],
     does not exist ends the script (``prog`` names it)."""
     roots = []
     for i, src in enumerate(sources):
-        if not src.exists():
+        if not resolve(src).exists():
             raise SystemExit(f"{prog}: {src} does not exist")
         roots.append(unpack_runs(src, tmp / str(i), names))
     return roots
