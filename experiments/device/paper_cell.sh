@@ -35,10 +35,14 @@ cp "$log" "$OUT/"; cp -r "${PAPER_OUT:-/tmp/paper_out}" "$OUT/paper${OUT_TAG:-}"
 # explanations. A cell cut after its agent stage but before its explanation (the call's timeout)
 # leaves an agent-only bundle, $OUT/agent_bundle_NAME.tgz (records and actors): from_bundle.sh
 # with it continues the cell's UTILITY variants on another machine from the explanation stage.
+# The explanation's state is checked here, not by a python start that fails: in session 64 a
+# call cut before the explanation spent its last 30 s on that failure, and the agent-only
+# export was killed half-written.
 run=/tmp/pw/$name
 if [ -z "${NO_BUNDLE:-}" ] && [ -f "$run/agent/evaluation.json" ] \
     && ! grep -q '"explained_again": false' "$run/config.json" 2> /dev/null; then
-  if ! { [ -d "$run/explain" ] && python -m utility_jax.portable export "$run" \
+  if ! { [ -e "$run/explain/seed0/explanation_state" ] \
+           && python -m utility_jax.portable export "$run" \
            "$OUT/bundle_$name.tgz" --records "${PAPER_OUT:-/tmp/paper_out}"; }; then
     python -m utility_jax.portable export "$run" "$OUT/agent_bundle_$name.tgz" --agent-only \
         --records "${PAPER_OUT:-/tmp/paper_out}" || echo "no bundle written (see above)"
