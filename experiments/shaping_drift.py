@@ -81,9 +81,10 @@ def unpack_sources(sources: list[Path], tmp: Path, names: tuple[str, ...],
     does not exist ends the script (``prog`` names it)."""
     roots = []
     for i, src in enumerate(sources):
-        if not resolve(src).exists():
+        real = resolve(src)
+        if not real.exists():
             raise SystemExit(f"{prog}: {src} does not exist")
-        roots.append(unpack_runs(src, tmp / str(i), names))
+        roots.append(unpack_runs(real, tmp / str(i), names))
     return roots
 
 
