@@ -74,8 +74,8 @@ def _relative(path: Path, repo: Path) -> str | None:
 def move(paths: list[Path], repo: Path | None = None) -> dict[str, dict]:
     """Archive ``paths``: each must be tracked and unchanged since HEAD; records HEAD's commit,
     the SHA-256 and the size of each in the manifest, then ``git rm`` each (left to commit).
-    Returns the new entries. :class:`ArchiveError` for a file outside the repository, untracked
-    or modified."""
+    Returns the new entries. :class:`ArchiveError` for a folder, a file outside the
+    repository, or one untracked or modified."""
     repo = repo or ROOT
     manifest = load_manifest(repo)
     head = _git(repo, "rev-parse", "HEAD")
@@ -84,6 +84,8 @@ def move(paths: list[Path], repo: Path | None = None) -> dict[str, dict]:
         rel = _relative(p, repo)
         if rel is None:
             raise ArchiveError(f"{p} is outside the repository {repo}")
+        if (repo / rel).is_dir():
+            raise ArchiveError(f"{rel} is a folder: name the files in it to archive")
         if not _git(repo, "ls-files", "--", rel):
             raise ArchiveError(f"{rel} is not tracked by git: commit it before archiving it")
         if _git(repo, "status", "--porcelain", "--", rel):

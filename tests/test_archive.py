@@ -70,6 +70,8 @@ def test_move_refuses_untracked_and_modified_files(repo):
     new.write_bytes(b"x")
     with pytest.raises(archive.ArchiveError, match="not tracked"):
         archive.move([new], repo)
+    with pytest.raises(archive.ArchiveError, match="is a folder"):
+        archive.move([repo / "results" / "cell"], repo)
     (repo / "results" / "notes.txt").write_text("changed\n")
     with pytest.raises(archive.ArchiveError, match="differs from HEAD"):
         archive.move([repo / "results" / "notes.txt"], repo)
