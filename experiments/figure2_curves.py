@@ -70,6 +70,12 @@ def reference_zero_action(path: Path | None, task: str, episode_length: int) -> 
     return float(row["return_mean"])
 
 
+def agent_label(data: dict) -> str:
+    """The agent line's label of one ``<setting>_<task>.json``: "SAC agent", or for Tables 4-5's
+    cells "PPO agent" / "TD3 agent" (their ``agent_algo``)."""
+    return f"{str(data.get('agent_algo') or 'sac').upper()} agent"
+
+
 def panel_title(setting: str, task: str, curves: dict) -> str:
     """A panel's title with its seed count ("delayed hopper, 5 seeds"; "3-5 seeds" when the
     methods' runs differ). The count goes here, not in the legend: the one legend is drawn in
@@ -91,7 +97,7 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels, missing, zero_lines = {}, [], {}
+    panels, missing, zero_lines, agent_labels = {}, [], {}, {}
     for task in tasks:
         f = results / f"{setting}_{task}.json"
         data = json.loads(f.read_text()) if f.exists() else {}
@@ -100,6 +106,7 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
             missing.append(task)
             continue
         panels[task] = curves
+        agent_labels[task] = agent_label(data)
         own = next((float(np.mean(r["zero_action"])) for r in reversed(data["runs"])
                     if r.get("zero_action")), None)  # the last run that recorded it
         if own is not None:
@@ -121,7 +128,7 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
             ax.plot(x, m, marker="o", ms=3, label=label)
             ax.fill_between(x, m - s, m + s, alpha=0.18)
         agent = next(iter(curves.values()))["agent_mean"]
-        ax.axhline(agent, color="k", ls="--", lw=1, label="SAC agent")
+        ax.axhline(agent, color="k", ls="--", lw=1, label=agent_labels[task])
         if task in zero_lines:
             own = zero_lines[task]["source"].startswith("this run")
             ax.axhline(zero_lines[task]["value"], color="gray", ls=":", lw=1.2,
@@ -130,7 +137,11 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
         ax.set_xlabel("improvement env steps (x1e4)")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("ground-truth return (mean ± std over seeds)")
-    axes[0][-1].legend(fontsize=7)
+    # One legend in the last panel, or one in each where the panels' labels differ (Tables 4-5's
+    # cells: "PPO continued" and "TD3 continued", their own agents).
+    labels = {tuple(ax.get_legend_handles_labels()[1]) for ax in axes[0]}
+    for ax in axes[0] if len(labels) > 1 else axes[0][-1:]:
+        ax.legend(fontsize=7)
     fig.tight_layout()
     out.mkdir(parents=True, exist_ok=True)
     stem = f"figure2_{setting}" + (f"_{tag}" if tag else "")
@@ -138,6 +149,7 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
     plt.close(fig)
     summary = {"setting": setting, "methods": list(methods) if methods is not None else None,
                "panels": panels, "titles": titles, "zero_action": zero_lines,
+               "agent_labels": agent_labels,
                "missing": missing}
     (out / f"{stem}.json").write_text(json.dumps(summary, indent=1))
     return summary

@@ -134,6 +134,22 @@ def test_figure2_panel_title_names_its_own_seed_counts():
     assert f2.panel_title("delayed", "ant", {"a": {"seeds": 1}}) == "delayed ant, 1 seed"
 
 
+def test_figure2_names_each_panels_own_agent(tmp_path):
+    """Tables 4-5's cells (PPO / TD3 agents) plotted beside each other: each panel's agent line
+    says its algorithm, and the panels' differing labels get a legend each."""
+    f2 = load_experiment("figure2_curves")
+    curve = {"env_steps": [10.0, 20.0], "eval_per_seed": [[1, 2], [3, 4]]}
+    for task, algo in (("ant_ppo", "ppo"), ("hopper_td3", "td3")):
+        run = {"agent": [0.0, 1.0], "methods": {"sac": {
+            "label": f"{algo.upper()} continued", "curve": curve}}}
+        (tmp_path / f"delayed_{task}.json").write_text(json.dumps(
+            {"agent_algo": algo, "runs": [run]}))
+    s = f2.main(["--results", str(tmp_path), "--tasks", "ant_ppo", "hopper_td3", "--tag", "t45"])
+    assert s["agent_labels"] == {"ant_ppo": "PPO agent", "hopper_td3": "TD3 agent"}
+    assert f2.agent_label({}) == "SAC agent"  # Table 1's files carry no agent_algo
+    assert list(s["panels"]["ant_ppo"]) == ["PPO continued"]
+
+
 def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(tmp_path):
     f2 = load_experiment("figure2_curves")
     curve = lambda rows: {"env_steps": [10.0, 20.0], "eval_per_seed": rows}  # noqa: E731
