@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tarfile
 import tempfile
 from pathlib import Path
 
@@ -43,6 +42,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling scripts, when imported
 from archive import resolve  # noqa: E402
+from shaping_drift import unpack_runs  # noqa: E402
 
 READ = ("config.json", "metrics.jsonl", "explanation.json", "irl_metrics.jsonl", "paper_run_id")
 """The files read from an archive (the run folders also hold links and checkpoints)."""
@@ -281,13 +281,7 @@ def unpacked(sources: list[Path], tmp: Path, script: str):
         real = resolve(src)
         if not real.exists():
             raise SystemExit(f"{script}: {src} does not exist")
-        root = real
-        if real.is_file():
-            root = tmp / str(i)
-            with tarfile.open(real) as tf:
-                keep = [m for m in tf.getmembers() if m.isfile() and Path(m.name).name in READ]
-                tf.extractall(root, members=keep, filter="data")
-        yield src, root
+        yield src, unpack_runs(real, tmp / str(i), READ)
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -70,6 +70,7 @@ def main(argv=None) -> dict:
     res = {"bundle": str(a.bundle), "task": cfg["task"], "delay": cfg["delay"],
            "episode_length": cfg["episode_length"], "episodes": a.episodes, "seed": a.seed,
            "commit": git_commit(), "seeds": {}}
+
     def rollouts(actor, ex, k_d, k_p):
         """[(valid, r, r_hat on r's scale)] on D's episodes (the agent's deterministic policy)
         and on pi_hat's (deterministic): one program for every seed (actor and explanation
