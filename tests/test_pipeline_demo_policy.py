@@ -35,8 +35,7 @@ def _captured_policy(monkeypatch, tmp_path, demo_policy, seen=None, **options):
     cfg = pipeline.PipelineConfig(agent=agent.cfg, explain_preset="tiny",
                                   improve=improve_preset("tiny"), demo_policy=demo_policy,
                                   **options)
-    pipeline._explain_all(env, cfg, tmp_path, ts, agent, seed=0, seeds=2, progress=False,
-                          log=lambda *_: None)
+    pipeline._explain_all(env, cfg, tmp_path, ts, agent, seed=0, seeds=2, log=lambda *_: None)
     return seen["act"], agent, params.actor
 
 

@@ -250,19 +250,20 @@ def explain_hparams(cfg: PipelineConfig):
 
 
 def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: int, seeds: int,
-                 progress: bool, log) -> list:
+                 log) -> list:
     """The explanation of every seed's agent (loaded when already on disk). The agent is a black
     box: only its policy's actions (``cfg.demo_policy``) on the demonstrations are used. ``ts``
     None (a run from a bundle, no agent state): a missing explanation is made again from the
     agent's actors that the bundle carried (``portable.ACTORS``), and must be on disk where it
-    carried none."""
+    carried none. The stage's log lines (one per part, one per tenth of ML-IRL) print with or
+    without progress bars: they are what a device call's log keeps of a stage it cut short."""
     from utility_jax.agents.algos import actor_params, policy_fn
     from utility_jax.explain import explain_preset, load_explanation, run_explanation_batched
 
     if cfg.demo_policy not in DEMO_POLICIES:
         raise ValueError(f"unknown demo policy {cfg.demo_policy!r}; choose one of "
                          f"{', '.join(DEMO_POLICIES)}")
-    ecfg = dataclasses.replace(explain_preset(cfg.explain_preset), progress=progress)
+    ecfg = dataclasses.replace(explain_preset(cfg.explain_preset), progress=True)
     if cfg.irl_iterations is not None:
         ecfg = dataclasses.replace(ecfg, irl=ecfg.irl.with_iterations(cfg.irl_iterations))
     if cfg.irl_objective is not None:
@@ -427,8 +428,7 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
     budgets = np.zeros(seeds)
     if any(m in UTILITY_VARIANTS for m in methods):
         t = time.perf_counter()
-        explanations = _explain_all(env, cfg, run_dir, ts, agent, seed=seed, seeds=seeds,
-                                    progress=progress, log=log)
+        explanations = _explain_all(env, cfg, run_dir, ts, agent, seed=seed, seeds=seeds, log=log)
         walls["explain"] = time.perf_counter() - t
         budgets = cfg.budget_fraction * np.array([reference_cost_return(e, cfg.budget_reference)
                                                   for e in explanations])

@@ -82,7 +82,8 @@ class RunArgs:
     deterministic: bool = False
     """Deterministic GPU kernels and highest matmul precision (slower)."""
     progress: bool = True
-    """Show progress bars."""
+    """Show progress bars (the stages' log lines, the explanation's included, print either
+    way)."""
     methods: tuple[Method, ...] = ("utility", "sac")
     """Improvement methods, run one after the other with the same budget: utility, sac (the agent's
     own algorithm continued), rice, sil, lir (for SAC, TD3 and PPO agents, fine-tuning with the

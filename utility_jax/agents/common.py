@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from utility_jax.agents.replay import Transition
+from utility_jax.envs.rollout import until_all_done
 
 
 def transition(env_state: Any, action: jax.Array, next_state: Any) -> Transition:
@@ -30,7 +31,8 @@ def transition(env_state: Any, action: jax.Array, next_state: Any) -> Transition
 
 def evaluate_policy(env: Any, act: Callable[..., jax.Array], key: jax.Array, episodes: int,
                     act_key: jax.Array | None = None) -> dict:
-    """Run ``act`` on ``episodes`` fresh episodes (parallel envs) for ``env.episode_length`` steps.
+    """Run ``act`` on ``episodes`` fresh episodes (parallel envs) for ``env.episode_length`` steps,
+    or until every one of them has ended (``utility_jax.envs.rollout``).
 
     Returns the mean and std of the undiscounted ground-truth (dense) return of the first episode
     of each env (the delayed return equals the dense one, so this is the task's true return), and
@@ -42,18 +44,19 @@ def evaluate_policy(env: Any, act: Callable[..., jax.Array], key: jax.Array, epi
     states = jax.vmap(env.reset)(jax.random.split(key, episodes))
     keys = None if act_key is None else jax.random.split(act_key, env.episode_length)
 
-    def step(carry, k):
+    def step(carry, t):
         state, ret, alive, length = carry
-        action = act(state.obs) if k is None else act(state.obs, k)
+        action = act(state.obs) if keys is None else act(state.obs, keys[t])
         state = jax.vmap(env.step)(state, action)
         ret = ret + alive * state.info["dense_reward"]
         length = length + alive
         alive = alive * (1.0 - state.done)
-        return (state, ret, alive, length), None
+        return state, ret, alive, length
 
     zeros = jnp.zeros(episodes)
-    (_, ret, _, length), _ = jax.lax.scan(step, (states, zeros, zeros + 1.0, zeros), keys,
-                                          length=env.episode_length)
+    # Stops once every episode has ended (what follows would add alive = 0 terms only).
+    (_, ret, _, length), _ = until_all_done(step, (states, zeros, zeros + 1.0, zeros),
+                                            env.episode_length, lambda c: c[2])
     return {"eval_return": ret.mean(), "eval_return_std": ret.std(), "eval_length": length.mean()}
 
 

@@ -5,8 +5,9 @@ take a, follow pi_hat to the episode end (M rollouts), and average the discounte
 then regress a network Q_omega on those targets.
 
 * :func:`mc_returns` is the estimator: N restored env states x M rollouts = N * M envs stepped side
-  by side (one vmapped ``lax.scan`` of ``horizon`` steps; optionally in sequential slices of
-  ``rollout_batch`` envs via ``lax.map`` to bound memory, still one program). Each rollout restores
+  by side (one vmapped loop of up to ``horizon`` steps that stops once every rollout has ended,
+  ``utility_jax.envs.rollout``; optionally in sequential slices of ``rollout_batch`` envs via
+  ``lax.map`` to bound memory, still one program). Each rollout restores
   its state with its own auto-reset key and draws its own policy noise from its own key, so the
   result is a deterministic function of the key and does not depend on the slicing. The reward
   summed is the env's ground-truth *delayed* reward (the restored delay accumulator included), or
@@ -38,6 +39,7 @@ import jax.numpy as jnp
 import optax
 
 from utility_jax.agents.networks import MLP
+from utility_jax.envs.rollout import until_all_done
 from utility_jax.envs.snapshot import restore
 from utility_jax.explain.demos import Demos, PolicyFn, collect_demos
 
@@ -234,12 +236,13 @@ def mc_returns(env, policy_fn: PolicyFn, policy_params, states, actions: jax.Arr
             r = nxt.reward if reward == "delayed" else nxt.info["dense_reward"]
             ret = ret + alive * disc * r
             alive = alive * (1.0 - nxt.done)
-            return (nxt, alive, ret, disc * discount), None
+            return nxt, alive, ret, disc * discount
 
         b = a0.shape[0]
         init = (st, jnp.ones((b,), jnp.float32), jnp.zeros((b,), jnp.float32),
                 jnp.ones((), jnp.float32))
-        (_, _, ret, _), _ = jax.lax.scan(body, init, jnp.arange(horizon))
+        # Stops once every rollout has ended (utility_jax.envs.rollout).
+        (_, _, ret, _), _ = until_all_done(body, init, horizon, lambda c: c[1])
         return ret
 
     if rollout_batch <= 0 or rollout_batch >= w:

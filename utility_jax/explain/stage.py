@@ -485,7 +485,9 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
     demos: Demos = jax.block_until_ready(p_demos(actors, k_demo))
     times["time_demos_s"] = time.perf_counter() - t
     demo_returns = _per_seed({"r": jnp.sum(demos.dense_reward * demos.valid, axis=-1).mean(-1)}, S)
-    _log(f"{cfg.num_demos} demonstrations, mean return {_fmt(demo_returns, 'r')}", cfg.progress)
+    _log(f"{cfg.num_demos} demonstrations, mean return {_fmt(demo_returns, 'r')} (programs "
+         f"traced in {times['time_trace_s']:.0f} s, demonstrations {times['time_demos_s']:.0f} s)",
+         cfg.progress)
 
     # ---- high level: ML-IRL ------------------------------------------------------------------
     t = time.perf_counter()
@@ -534,7 +536,9 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
     times["time_pi_hat_episodes_s"] = time.perf_counter() - t
     _log(f"imitation: agent {_fmt(imitation, 'agent_return')}, pi_hat "
          f"{_fmt(imitation, 'pi_hat_return')}, log-lik {_fmt(imitation, 'log_likelihood', '.3f')}, "
-         f"action error {_fmt(imitation, 'action_error', '.3f')}", cfg.progress)
+         f"action error {_fmt(imitation, 'action_error', '.3f')} (ML-IRL "
+         f"{times['time_irl_s']:.0f} s, pi_hat's episodes {times['time_pi_hat_episodes_s']:.0f} s)",
+         cfg.progress)
 
     # ---- low level: Monte-Carlo Q, regression, misleading level ------------------------------
     t = time.perf_counter()
@@ -545,7 +549,9 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
     q_metrics = _per_seed(q_metrics, S)
     times["time_q_fit_s"] = time.perf_counter() - t
     _log(f"Q_omega: held-out R^2 {_fmt(q_metrics, 'q_r2_heldout', '.3f')} "
-         f"(noise ceiling {_fmt(q_metrics, 'q_r2_ceiling_heldout', '.3f')})", cfg.progress)
+         f"(noise ceiling {_fmt(q_metrics, 'q_r2_ceiling_heldout', '.3f')}; Monte-Carlo "
+         f"rollouts {times['time_mc_rollouts_s']:.0f} s, fit {times['time_q_fit_s']:.0f} s)",
+         cfg.progress)
 
     t = time.perf_counter()
     pairs, cost, level, low = p_low(q_params, actor, demos, ph_cost, k_mis, hp.misleading,
