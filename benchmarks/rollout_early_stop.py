@@ -1,20 +1,23 @@
 """Rollouts that stop once every episode has ended, against the full-length scan (session 65).
 
-At T = 1000 hopper's episodes end after about 120 steps, yet a ``lax.scan`` over T steps every env
-T times. Since session 65 the evaluation (``evaluate_policy``: every chunk of every stage), ML-IRL's
-fresh pi_hat episodes (``collect_demos`` without snapshots: every ML-IRL iteration) and the
-Monte-Carlo rollouts stop at the last episode's end (``utility_jax.envs.rollout``). This times,
-in one process, the early-stopping evaluation and pi_hat-episode programs against their
+At T = 1000 hopper's episodes end after about 120 steps, yet a ``lax.scan`` over T steps every
+env T times. Since session 65 the evaluation (``evaluate_policy``: every chunk of every stage),
+ML-IRL's fresh pi_hat episodes (``collect_demos`` without snapshots: every ML-IRL iteration) and
+the Monte-Carlo rollouts stop at the last episode's end (``utility_jax.envs.rollout``). This
+times, in one process, the early-stopping evaluation and pi_hat-episode programs against their
 full-length scans (the code before session 65, kept here as the reference), vmapped over
 ``--seeds`` seeds of ``--episodes`` episodes each, for each policy of ``--policies``: ``zero``
 (a = 0, hopper's 149-step episodes), ``random`` (uniform actions) and ``halfzero`` (a = 0 in
 half the episodes, uniform in the rest). Each figure is the median of ``--repeats`` runs after
-one compile-and-run; ``speedup`` is the scan's time over the early stop's, both measured here.
+one compile-and-run; ``speedup`` is the scan's time over the early stop's, both measured here,
+and ``compile_extra_s`` about what the early stop's compile costs more (each first call less its
+median). At T <= ``utility_jax.envs.rollout.SCAN_UP_TO`` (200) the code's loops are the scan
+too.
 
     python benchmarks/rollout_early_stop.py --task hopper --episode-length 1000 \
         --out results/bench/rollout_early_stop_hopper_cpu.json
-    python benchmarks/rollout_early_stop.py --task point_mass --episode-length 50 --seeds 2 \
-        --episodes 4 --repeats 1 --out /tmp/r.json     # never terminates: no speed-up
+    python benchmarks/rollout_early_stop.py --task point_mass --episode-length 300 --seeds 2 \
+        --episodes 4 --repeats 1 --out /tmp/r.json     # never ends early: the loop's own cost
 
 Prints a table and writes JSON (after each row, so that a run cut short keeps its rows).
 """
@@ -140,13 +143,14 @@ def main(argv: list[str] | None = None) -> dict:
     a = p.parse_args(argv)
     if a.repeats < 1 or a.seeds < 1 or a.episodes < 1:
         raise SystemExit("--repeats, --seeds and --episodes must be >= 1")
-    from utility_jax.envs import make_env
+    from utility_jax.envs import make_env, rollout
 
     env = make_env(a.task, delay=a.delay, episode_length=a.episode_length)
     keys = jax.random.split(jax.random.PRNGKey(0), a.seeds)
     rows: list[dict] = []
     res = {"task": a.task, "episode_length": a.episode_length, "delay": a.delay,
-           "seeds": a.seeds, "episodes": a.episodes, "repeats": a.repeats, "rows": rows,
+           "scan_up_to": rollout.SCAN_UP_TO, "seeds": a.seeds, "episodes": a.episodes,
+           "repeats": a.repeats, "rows": rows,
            "device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
            "host": platform.node(), "jax": jax.__version__}
     a.out.parent.mkdir(parents=True, exist_ok=True)
@@ -162,6 +166,9 @@ def main(argv: list[str] | None = None) -> dict:
                 row[f"{label}_check"] = float(np.sum(out[2]))
                 row["mean_length"] = float(np.mean(out[1]))
             row["speedup"] = row["scan_s"] / row["stop_s"]
+            # Compile time, about: the first call less a later one.
+            row["compile_extra_s"] = ((row["stop_first_s"] - row["stop_s"])
+                                      - (row["scan_first_s"] - row["scan_s"]))
             # The same episodes: the two must agree (up to float rounding).
             row["same_return"] = bool(np.isclose(row["scan_return"], row["stop_return"],
                                                  rtol=1e-4, atol=1e-3))
@@ -172,11 +179,12 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"\n{a.task}, T = {a.episode_length}, {a.seeds} seeds x {a.episodes} episodes, "
           f"{res['backend']} ({res['device']}); median of {a.repeats}")
     print("| policy | program | mean episode length | scan (s) | early stop (s) | speed-up | "
-          "same return |")
-    print("|---|---|---|---|---|---|---|")
+          "compile, early stop less scan (s) | same return |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['policy']} | {r['program']} | {r['mean_length']:.0f} | {r['scan_s']:.3f} | "
-              f"{r['stop_s']:.3f} | {r['speedup']:.2f}x | {r['same_return']} |")
+              f"{r['stop_s']:.3f} | {r['speedup']:.2f}x | {r['compile_extra_s']:+.1f} | "
+              f"{r['same_return']} |")
     return res
 
 

@@ -13,7 +13,7 @@ from brax.envs.base import State
 from experiment_scripts import load_benchmark
 
 from utility_jax.agents.common import evaluate_policy
-from utility_jax.envs import index_state, make_env, register_task, stack_states
+from utility_jax.envs import index_state, make_env, register_task, rollout, stack_states
 from utility_jax.envs.probes import _Probe
 from utility_jax.envs.rollout import rows_until_all_done, until_all_done
 from utility_jax.explain.demos import collect_demos
@@ -50,6 +50,12 @@ def env():
     return make_env("test_falling", delay=0, episode_length=T)
 
 
+@pytest.fixture(autouse=True)
+def early_stop_at_any_length(monkeypatch):
+    """Loops of T = 30 steps would stay a scan (``SCAN_UP_TO``): these tests check the stop."""
+    monkeypatch.setattr(rollout, "SCAN_UP_TO", 0)
+
+
 def test_until_all_done_stops_at_the_last_end_and_equals_the_scan():
     death = jnp.array([3, 7, 5])
 
@@ -73,6 +79,19 @@ def test_until_all_done_stops_at_the_last_end_and_equals_the_scan():
     assert int(steps) == 7
     np.testing.assert_array_equal(np.asarray(rows[:, 0]), [0, 1, 2, 0, 0, 0, 0, 0, 0, 0])
     np.testing.assert_array_equal(np.asarray(rows[7:]), 0)
+
+
+def test_short_loops_stay_a_scan_of_every_step(monkeypatch):
+    monkeypatch.setattr(rollout, "SCAN_UP_TO", 10)
+    alive0 = jnp.ones(2)
+    step = lambda c, t: (c[0] * (t < 2), c[1] + 1.0)
+    (_, count), steps = until_all_done(step, (alive0, jnp.zeros(2)), 10, lambda c: c[0])
+    assert int(steps) == 10 and float(count[0]) == 10.0  # all 10 steps, though dead at t = 2
+    (_, count), steps = until_all_done(step, (alive0, jnp.zeros(2)), 11, lambda c: c[0])
+    assert int(steps) == 3 and float(count[0]) == 3.0  # above SCAN_UP_TO: stops
+    _, rows, steps = rows_until_all_done(lambda c, t: (c * (t < 2), t), alive0, 10,
+                                         lambda c: c)
+    assert int(steps) == 10 and np.asarray(rows).tolist() == list(range(10))
 
 
 def _evaluate_by_scan(env, act, key, episodes):

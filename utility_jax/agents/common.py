@@ -32,7 +32,7 @@ def transition(env_state: Any, action: jax.Array, next_state: Any) -> Transition
 def evaluate_policy(env: Any, act: Callable[..., jax.Array], key: jax.Array, episodes: int,
                     act_key: jax.Array | None = None) -> dict:
     """Run ``act`` on ``episodes`` fresh episodes (parallel envs) for ``env.episode_length`` steps,
-    or until every one of them has ended (``utility_jax.envs.rollout``).
+    or until every one of them has ended (``utility_jax.envs.rollout``: at T > 200).
 
     Returns the mean and std of the undiscounted ground-truth (dense) return of the first episode
     of each env (the delayed return equals the dense one, so this is the task's true return), and

@@ -85,7 +85,8 @@ def collect_demos(env, policy: Policy, key: jax.Array, num_trajectories: int,
       length: steps per trajectory; default ``env.episode_length`` (one full episode).
       keep_states: store the env-state snapshot before every step (needed for restarts).
         Without them the rollout stops once every trajectory has ended
-        (``utility_jax.envs.rollout``; the rows after it are zeros, valid 0).
+        (``utility_jax.envs.rollout``, at ``length`` > 200; the rows after it are zeros,
+        valid 0).
     """
     length = int(env.episode_length if length is None else length)
     k_reset, k_act = jax.random.split(key)
