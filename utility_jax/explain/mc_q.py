@@ -4,15 +4,15 @@ Appendix B.2 of the paper: roll out pi_hat to get many (s, a) samples; from each
 take a, follow pi_hat to the episode end (M rollouts), and average the discounted ground-truth return;
 then regress a network Q_omega on those targets.
 
-* :func:`mc_returns` is the estimator: N restored env states x M rollouts = N * M envs stepped side
-  by side (one vmapped loop of up to ``horizon`` steps that stops once every rollout has ended,
-  ``utility_jax.envs.rollout``; optionally in sequential slices of ``rollout_batch`` envs via
-  ``lax.map`` to bound memory, still one program). Each rollout restores
-  its state with its own auto-reset key and draws its own policy noise from its own key, so the
-  result is a deterministic function of the key and does not depend on the slicing. The reward
-  summed is the env's ground-truth *delayed* reward (the restored delay accumulator included), or
-  the dense one with ``reward="dense"``. A rollout stops at its first episode end (termination or
-  time limit): the terminal state is absorbing with zero reward (paper section 3).
+* :func:`mc_returns` is the estimator: N restored env states x M rollouts = N * M envs stepped
+  side by side (one vmapped loop of up to ``horizon`` steps that stops once every rollout has
+  ended where ``horizon`` > 200, ``utility_jax.envs.rollout``; optionally in sequential slices of
+  ``rollout_batch`` envs via ``lax.map`` to bound memory, still one program). Each rollout
+  restores its state with its own auto-reset key and draws its own policy noise from its own key,
+  so the result is a deterministic function of the key and does not depend on the slicing. The
+  reward summed is the env's ground-truth *delayed* reward (the restored delay accumulator
+  included), or the dense one with ``reward="dense"``. A rollout stops at its first episode end
+  (termination or time limit): the terminal state is absorbing with zero reward (paper section 3).
 * :func:`build_regression_set` picks the (s, a) samples: states drawn from fresh pi_hat rollouts
   and from the demonstrations (both stored as env-state snapshots), each with several actions
   (its own action, pi_hat samples, uniform samples), so Q_omega is also trained on the actions the
@@ -241,7 +241,7 @@ def mc_returns(env, policy_fn: PolicyFn, policy_params, states, actions: jax.Arr
         b = a0.shape[0]
         init = (st, jnp.ones((b,), jnp.float32), jnp.zeros((b,), jnp.float32),
                 jnp.ones((), jnp.float32))
-        # Stops once every rollout has ended (utility_jax.envs.rollout).
+        # Stops once every rollout has ended (utility_jax.envs.rollout, horizon > 200).
         (_, _, ret, _), _ = until_all_done(body, init, horizon, lambda c: c[1])
         return ret
 
