@@ -56,7 +56,12 @@ def early_stop_at_any_length(monkeypatch):
     monkeypatch.setattr(rollout, "SCAN_UP_TO", 0)
 
 
-def test_until_all_done_stops_at_the_last_end_and_equals_the_scan():
+@pytest.mark.parametrize("chunk, stop_at", [(1, 7), (4, 8)])
+def test_until_all_done_stops_after_the_last_end_and_equals_the_scan(monkeypatch, chunk,
+                                                                     stop_at):
+    """It stops at the end of the chunk in which the last episode ended (chunks of 1 step: at
+    that step)."""
+    monkeypatch.setattr(rollout, "CHUNK", chunk)
     death = jnp.array([3, 7, 5])
 
     def step(c, t):
@@ -67,22 +72,30 @@ def test_until_all_done_stops_at_the_last_end_and_equals_the_scan():
     init = (jnp.ones(3), jnp.zeros(3))
     (alive, total), steps = jax.jit(lambda c: until_all_done(step, c, 20, lambda c: c[0]))(init)
     (_, ref), _ = jax.lax.scan(lambda c, t: (step(c, t), None), init, jnp.arange(20))
-    assert int(steps) == 7
+    assert int(steps) == stop_at
     np.testing.assert_array_equal(np.asarray(total), np.asarray(ref))
     np.testing.assert_array_equal(np.asarray(total), [6.0, 28.0, 15.0])
     # The length bounds it when an episode outlives it; rows of the steps not run are zeros.
     _, rows, steps = rows_until_all_done(lambda c, t: (step(c, t), t * c[0]), init, 4,
                                          lambda c: c[0])
     assert int(steps) == 4 and rows.shape == (4, 3)
-    _, rows, steps = rows_until_all_done(lambda c, t: (step(c, t), t * c[0]), init, 10,
+    _, rows, steps = rows_until_all_done(lambda c, t: (step(c, t), t * c[0]), init, 16,
                                          lambda c: c[0])
-    assert int(steps) == 7
-    np.testing.assert_array_equal(np.asarray(rows[:, 0]), [0, 1, 2, 0, 0, 0, 0, 0, 0, 0])
-    np.testing.assert_array_equal(np.asarray(rows[7:]), 0)
+    assert int(steps) == stop_at
+    np.testing.assert_array_equal(np.asarray(rows[:, 0]), [0, 1, 2] + [0] * 13)
+    np.testing.assert_array_equal(np.asarray(rows[:, 1]), list(range(7)) + [0] * 9)
+    np.testing.assert_array_equal(np.asarray(rows[stop_at:]), 0)
+
+
+def test_chunks_divide_the_length():
+    assert rollout.chunk_size(1000) == 25 and rollout.chunk_size(300) == 25
+    assert rollout.chunk_size(30) == 15 and rollout.chunk_size(7) == 7
+    assert rollout.chunk_size(201) == 3 and rollout.chunk_size(211) == 1
 
 
 def test_short_loops_stay_a_scan_of_every_step(monkeypatch):
     monkeypatch.setattr(rollout, "SCAN_UP_TO", 10)
+    monkeypatch.setattr(rollout, "CHUNK", 1)
     alive0 = jnp.ones(2)
     step = lambda c, t: (c[0] * (t < 2), c[1] + 1.0)
     (_, count), steps = until_all_done(step, (alive0, jnp.zeros(2)), 10, lambda c: c[0])

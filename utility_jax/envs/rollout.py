@@ -7,6 +7,12 @@ terms weighted by ``alive = 0``. :func:`until_all_done` runs the same step funct
 ``lax.while_loop`` that also stops when no episode is alive any more; what a caller keeps (sums
 weighted by ``alive``, rows marked valid) is the same as the scan's, and the steps it skips cost
 nothing. Under ``vmap`` (seeds) the loop runs until the last episode of the batch has ended.
+It checks between chunks of ``CHUNK`` (25) scanned steps, not after each step: under ``vmap``
+a while loop with a batched condition selects its whole carry (the envs' states) every
+iteration. On halfcheetah, whose episodes never end early, a per-step loop ran at 0.76x
+(evaluation) and 0.59x (episodes with rows) of the scan's speed, the chunked one at 0.76x and
+0.71x (dev CPU, session 65): there the stop costs time. After the last end it runs at most
+the rest of its chunk.
 
 Loops of at most ``SCAN_UP_TO`` steps stay a ``lax.scan``: the while loop compiles slower (on
 the dev CPU, hopper's vmapped evaluation took 41 s against the scan's 29 s, session 65), and at
@@ -24,30 +30,28 @@ import jax.numpy as jnp
 SCAN_UP_TO = 200
 """Loops of at most this many steps are a plain ``lax.scan`` of all of them (module docstring)."""
 
+CHUNK = 25
+"""Steps scanned between two checks for a live episode, at most (``chunk_size``)."""
+
+
+def chunk_size(length: int, target: int | None = None) -> int:
+    """Steps per chunk of a loop of ``length`` steps: the largest divisor of ``length`` that is
+    at most ``target`` (default ``CHUNK``)."""
+    target = CHUNK if target is None else target
+    return next(d for d in range(min(target, length), 0, -1) if length % d == 0)
+
 
 def until_all_done(step: Callable[[Any, jax.Array], Any], carry: Any, length: int,
                    alive: Callable[[Any], jax.Array]) -> tuple[Any, jax.Array]:
-    """``carry = step(carry, t)`` for ``t = 0, 1, ...`` while ``t < length`` and some entry of
-    ``alive(carry)`` (the episodes' alive flags, 1 until an episode ends) is above 0; all
-    ``length`` steps when ``length <= SCAN_UP_TO``.
+    """``carry = step(carry, t)`` for ``t = 0, 1, ...`` in chunks of ``chunk_size(length)``
+    scanned steps while ``t < length`` and, before each chunk, some entry of ``alive(carry)``
+    (the episodes' alive flags, 1 until an episode ends) is above 0; all ``length`` steps when
+    ``length <= SCAN_UP_TO``.
 
     The caller's ``step`` must leave what it returns unchanged for episodes whose alive flag is 0
     (their terms weighted by it), so that stopping early equals ``length`` steps of a scan.
     Returns (the final carry, the number of steps run, an int32 scalar)."""
-    if length <= SCAN_UP_TO:
-        carry, _ = jax.lax.scan(lambda c, t: (step(c, t), None), carry,
-                                jnp.arange(length, dtype=jnp.int32))
-        return carry, jnp.asarray(length, jnp.int32)
-
-    def cond(c):
-        t, inner = c
-        return (t < length) & jnp.any(alive(inner) > 0)
-
-    def body(c):
-        t, inner = c
-        return t + 1, step(inner, t)
-
-    t, carry = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), carry))
+    carry, _, t = rows_until_all_done(lambda c, t: (step(c, t), None), carry, length, alive)
     return carry, t
 
 
@@ -55,20 +59,28 @@ def rows_until_all_done(step: Callable[[Any, jax.Array], tuple[Any, Any]], carry
                         length: int, alive: Callable[[Any], jax.Array]) -> tuple[Any, Any, Any]:
     """:func:`until_all_done` for a step that also emits a row per step, ``step(carry, t) ->
     (carry, row)``, like ``lax.scan``'s: returns (the final carry, the rows stacked on a leading
-    axis of ``length``, the number of steps run). Rows of the steps not run are zeros; the caller
-    marks them invalid (their alive flag is 0)."""
+    axis of ``length``, the number of steps run). Rows of the chunks not run are zeros; the
+    caller marks them invalid (their alive flag is 0)."""
     if length <= SCAN_UP_TO:
         carry, rows = jax.lax.scan(step, carry, jnp.arange(length, dtype=jnp.int32))
         return carry, rows, jnp.asarray(length, jnp.int32)
-    row_shape = jax.eval_shape(lambda c: step(c, jnp.zeros((), jnp.int32))[1], carry)
-    rows0 = jax.tree_util.tree_map(lambda s: jnp.zeros((length,) + s.shape, s.dtype), row_shape)
+    c = chunk_size(length)
+    n = length // c
+    row_shape = jax.eval_shape(lambda x: step(x, jnp.zeros((), jnp.int32))[1], carry)
+    rows0 = jax.tree_util.tree_map(lambda s: jnp.zeros((n, c) + s.shape, s.dtype), row_shape)
 
-    def step_rows(c, t):
-        inner, rows = c
-        inner, row = step(inner, t)
-        rows = jax.tree_util.tree_map(lambda r, x: r.at[t].set(x), rows, row)
-        return inner, rows
+    def cond(x):
+        k, inner, _ = x
+        return (k < n) & jnp.any(alive(inner) > 0)
 
-    (carry, rows), t = until_all_done(step_rows, (carry, rows0), length,
-                                      lambda c: alive(c[0]))
-    return carry, rows, t
+    def body(x):
+        # One chunk: c steps in a scan (under vmap a while loop with a batched condition selects
+        # its whole carry each iteration; per chunk, not per step, that costs little).
+        k, inner, rows = x
+        inner, block = jax.lax.scan(step, inner, k * c + jnp.arange(c, dtype=jnp.int32))
+        rows = jax.tree_util.tree_map(lambda r, b: r.at[k].set(b), rows, block)
+        return k + 1, inner, rows
+
+    k, carry, rows = jax.lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), carry, rows0))
+    rows = jax.tree_util.tree_map(lambda r: r.reshape((length,) + r.shape[2:]), rows)
+    return carry, rows, k * c
