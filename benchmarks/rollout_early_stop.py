@@ -5,14 +5,14 @@ env T times. Since session 65 the evaluation (``evaluate_policy``: every chunk o
 ML-IRL's fresh pi_hat episodes (``collect_demos`` without snapshots: every ML-IRL iteration) and
 the Monte-Carlo rollouts stop at the last episode's end (``utility_jax.envs.rollout``). This
 times, in one process, the early-stopping evaluation and pi_hat-episode programs against their
-full-length scans (the code before session 65, kept here as the reference), vmapped over
-``--seeds`` seeds of ``--episodes`` episodes each, for each policy of ``--policies``: ``zero``
-(a = 0, hopper's 149-step episodes), ``random`` (uniform actions) and ``halfzero`` (a = 0 in
-half the episodes, uniform in the rest). Each figure is the median of ``--repeats`` runs after
-one compile-and-run; ``speedup`` is the scan's time over the early stop's, both measured here,
-and ``compile_extra_s`` about what the early stop's compile costs more (each first call less its
-median). At T <= ``utility_jax.envs.rollout.SCAN_UP_TO`` (200) the code's loops are the scan
-too.
+full-length scans (the same code traced with ``SCAN_UP_TO`` raised to T: the loops before
+session 65), vmapped over ``--seeds`` seeds of ``--episodes`` episodes each, for each policy of
+``--policies``: ``zero`` (a = 0, hopper's 149-step episodes), ``random`` (uniform actions) and
+``halfzero`` (a = 0 in half the episodes, uniform in the rest). Each figure is the median of
+``--repeats`` runs after one compile-and-run; ``speedup`` is the scan's time over the early
+stop's, both measured here, and ``compile_extra_s`` about what the early stop's compile costs
+more (each first call less its median). At T <= ``utility_jax.envs.rollout.SCAN_UP_TO`` (200)
+the code keeps the scan; the ``stop`` rows there time the early stop it does not use.
 
     python benchmarks/rollout_early_stop.py --task hopper --episode-length 1000 \
         --out results/bench/rollout_early_stop_hopper_cpu.json
@@ -25,6 +25,7 @@ Prints a table and writes JSON (after each row, so that a run cut short keeps it
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import platform
 import time
@@ -55,25 +56,8 @@ def make_policy(name: str, action_size: int):
     raise SystemExit(f"unknown policy {name!r}; choose among {', '.join(POLICIES)}")
 
 
-def scan_evaluation(env, policy, key, episodes: int):
-    """The evaluation as a scan of all T steps (``evaluate_policy`` before session 65)."""
-    k_reset, k_act = jax.random.split(key)
-    states = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
-
-    def step(carry, k):
-        state, ret, alive, length = carry
-        state = jax.vmap(env.step)(state, policy(state.obs, k))
-        ret = ret + alive * state.info["dense_reward"]
-        return (state, ret, alive * (1.0 - state.done), length + alive), None
-
-    z = jnp.zeros(episodes)
-    (_, ret, _, length), _ = jax.lax.scan(step, (states, z, z + 1.0, z),
-                                          jax.random.split(k_act, env.episode_length))
-    return ret.mean(), length.mean(), length.mean()
-
-
-def stopping_evaluation(env, policy, key, episodes: int):
-    """The evaluation of session 65 (``evaluate_policy``, with a key per step)."""
+def evaluation(env, policy, key, episodes: int):
+    """``evaluate_policy`` with a key per step: (return, mean length, check value)."""
     from utility_jax.agents.common import evaluate_policy
 
     k_reset, k_act = jax.random.split(key)
@@ -81,37 +65,32 @@ def stopping_evaluation(env, policy, key, episodes: int):
     return ev["eval_return"], ev["eval_length"], ev["eval_length"]
 
 
-def scan_episodes(env, policy, key, episodes: int):
-    """ML-IRL's fresh episodes as a scan of all T steps (``collect_demos`` without snapshots,
-    before session 65): the rows' valid mask and the undiscounted returns."""
-    from utility_jax.explain.demos import _clip_action
-
-    k_reset, k_act = jax.random.split(key)
-    state0 = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
-
-    def body(carry, k):
-        state, alive = carry
-        action = _clip_action(policy(state.obs, k))
-        nxt = jax.vmap(env.step)(state, action)
-        out = (state.obs, action, nxt.info["dense_reward"], alive)
-        return (nxt, alive * (1.0 - nxt.done)), out
-
-    _, (obs, action, r, valid) = jax.lax.scan(body, (state0, jnp.ones(episodes)),
-                                              jax.random.split(k_act, env.episode_length))
-    return jnp.sum(r * valid, 0).mean(), jnp.sum(valid, 0).mean(), jnp.sum(obs * valid[..., None])
-
-
-def stopping_episodes(env, policy, key, episodes: int):
-    """ML-IRL's fresh episodes of session 65 (``collect_demos(..., keep_states=False)``)."""
+def episodes_without_snapshots(env, policy, key, episodes: int):
+    """ML-IRL's fresh episodes, ``collect_demos(..., keep_states=False)``: (mean return, mean
+    length, the valid rows' observation sum as a check value)."""
     from utility_jax.explain.demos import collect_demos
 
     d = collect_demos(env, policy, key, episodes, keep_states=False)
     return d.returns().mean(), d.valid.sum(1).mean(), jnp.sum(d.obs * d.valid[..., None])
 
 
-PROGRAMS = {"evaluation": (scan_evaluation, stopping_evaluation),
-            "pi_hat episodes": (scan_episodes, stopping_episodes)}
-"""Program -> (full-length scan, early stop)."""
+PROGRAMS = {"evaluation": evaluation, "pi_hat episodes": episodes_without_snapshots}
+"""The programs timed, each traced twice: as the full scan and with the early stop."""
+
+
+@contextlib.contextmanager
+def loops(kind: str, length: int):
+    """While tracing inside it, the code's rollout loops of ``length`` steps are ``"scan"`` (all
+    steps, the code before session 65: ``rollout.SCAN_UP_TO`` raised to ``length``) or
+    ``"stop"`` (the early stop, ``SCAN_UP_TO`` lowered below ``length``)."""
+    from utility_jax.envs import rollout
+
+    old = rollout.SCAN_UP_TO
+    rollout.SCAN_UP_TO = length if kind == "scan" else min(old, length - 1)
+    try:
+        yield
+    finally:
+        rollout.SCAN_UP_TO = old
 
 
 def time_program(fn, keys, repeats: int) -> tuple[float, float, tuple]:
@@ -156,11 +135,12 @@ def main(argv: list[str] | None = None) -> dict:
     a.out.parent.mkdir(parents=True, exist_ok=True)
     for pol_name in a.policies:
         policy = make_policy(pol_name, int(env.action_size))
-        for prog, (scan_fn, stop_fn) in PROGRAMS.items():
+        for prog, f in PROGRAMS.items():
             row = {"policy": pol_name, "program": prog}
-            for label, f in (("scan", scan_fn), ("stop", stop_fn)):
+            for label in ("scan", "stop"):
                 fn = jax.jit(jax.vmap(lambda k, f=f, p=policy: f(env, p, k, a.episodes)))
-                first, med, out = time_program(fn, keys, a.repeats)
+                with loops(label, a.episode_length):  # traced at the first call
+                    first, med, out = time_program(fn, keys, a.repeats)
                 row[f"{label}_first_s"], row[f"{label}_s"] = first, med
                 row[f"{label}_return"] = float(np.mean(out[0]))
                 row[f"{label}_check"] = float(np.sum(out[2]))
