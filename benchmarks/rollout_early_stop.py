@@ -12,7 +12,9 @@ session 65), vmapped over ``--seeds`` seeds of ``--episodes`` episodes each, for
 ``--repeats`` runs after one compile-and-run; ``speedup`` is the scan's time over the early
 stop's, both measured here, and ``compile_extra_s`` about what the early stop's compile costs
 more (each first call less its median). At T <= ``utility_jax.envs.rollout.SCAN_UP_TO`` (200)
-the code keeps the scan; the ``stop`` rows there time the early stop it does not use.
+the code keeps the scan, and so it does on tasks whose episodes cannot end early
+(``episodes_can_end`` False, in the JSON: halfcheetah, point_mass; since session 66); the
+``stop`` rows there time the early stop it does not use.
 
     python benchmarks/rollout_early_stop.py --task hopper --episode-length 1000 \
         --out results/bench/rollout_early_stop_hopper_cpu.json
@@ -79,18 +81,24 @@ PROGRAMS = {"evaluation": evaluation, "pi_hat episodes": episodes_without_snapsh
 
 
 @contextlib.contextmanager
-def loops(kind: str, length: int):
-    """While tracing inside it, the code's rollout loops of ``length`` steps are ``"scan"`` (all
-    steps, the code before session 65: ``rollout.SCAN_UP_TO`` raised to ``length``) or
-    ``"stop"`` (the early stop, ``SCAN_UP_TO`` lowered below ``length``)."""
+def loops(kind: str, length: int, env):
+    """While tracing inside it, the code's rollout loops of ``length`` steps of ``env`` are
+    ``"scan"`` (all steps, the code before session 65: ``rollout.SCAN_UP_TO`` raised to
+    ``length``) or ``"stop"`` (the early stop, ``SCAN_UP_TO`` lowered below ``length``, and
+    forced on a task whose episodes cannot end early, which the code runs as a scan since
+    session 66: the row then times the loop's own cost)."""
     from utility_jax.envs import rollout
 
     old = rollout.SCAN_UP_TO
     rollout.SCAN_UP_TO = length if kind == "scan" else min(old, length - 1)
+    can_end = env.episodes_can_end
+    if kind == "stop":
+        env.episodes_can_end = True  # the instance's value over TaskEnv's cached property
     try:
         yield
     finally:
         rollout.SCAN_UP_TO = old
+        env.episodes_can_end = can_end
 
 
 def time_program(fn, keys, repeats: int) -> tuple[float, float, tuple]:
@@ -128,6 +136,7 @@ def main(argv: list[str] | None = None) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(0), a.seeds)
     rows: list[dict] = []
     res = {"task": a.task, "episode_length": a.episode_length, "delay": a.delay,
+           "episodes_can_end": env.episodes_can_end,
            "scan_up_to": rollout.SCAN_UP_TO, "seeds": a.seeds, "episodes": a.episodes,
            "repeats": a.repeats, "rows": rows,
            "device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
@@ -139,7 +148,7 @@ def main(argv: list[str] | None = None) -> dict:
             row = {"policy": pol_name, "program": prog}
             for label in ("scan", "stop"):
                 fn = jax.jit(jax.vmap(lambda k, f=f, p=policy: f(env, p, k, a.episodes)))
-                with loops(label, a.episode_length):  # traced at the first call
+                with loops(label, a.episode_length, env):  # traced at the first call
                     first, med, out = time_program(fn, keys, a.repeats)
                 row[f"{label}_first_s"], row[f"{label}_s"] = first, med
                 row[f"{label}_return"] = float(np.mean(out[0]))

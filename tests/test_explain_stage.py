@@ -32,6 +32,8 @@ def test_run_explanation_on_point_mass_writes_the_report(tmp_path):
     assert env.step_traces == 5, env.step_sites
     # Every program ran as compiled ahead of time (utility_jax.aot): no recompile.
     assert ex.metrics["aot_fallbacks"] == 0
+    # ... and each program's compile time is kept (a device log's first question).
+    assert ex.metrics["compile_s_irl_iteration"] > 0 and ex.metrics["compile_s_demonstrations"] > 0
 
     doc = json.loads((tmp_path / "explanation.json").read_text())
     assert doc["task"] == "point_mass" and doc["top_k"] == 4 and len(doc["pairs"]) == 4

@@ -182,3 +182,36 @@ def test_benchmark_times_both_loops_on_the_same_episodes(env, tmp_path):
     assert all(r["same_return"] and r["scan_check"] == pytest.approx(r["stop_check"], rel=1e-5)
                for r in saved["rows"])
     assert all(0 < r["mean_length"] < T / 2 for r in saved["rows"])
+
+
+@pytest.mark.parametrize("task, kwargs, can_end", [
+    ("test_falling", {}, True),
+    ("point_mass", {}, False),           # done is the constant 0
+    ("probe_onestep", {}, False),        # a constant done (1) counts as never ending
+    ("hopper", {}, True),
+    ("halfcheetah", {}, False),
+    ("hopper", {"terminate_when_unhealthy": False}, False),
+])
+def test_episodes_can_end_reads_the_task_step(env, task, kwargs, can_end):
+    e = make_env(task, delay=0, episode_length=T, **kwargs)
+    assert e.episodes_can_end is can_end
+    assert rollout.episodes_can_end(e.raw_env) is can_end  # the raw task, without the cache
+
+
+def _has_while(fn, *args) -> bool:
+    return "while[" in str(jax.make_jaxpr(fn)(*args))
+
+
+def test_tasks_whose_episodes_never_end_keep_the_scan(env):
+    """point_mass's episodes end only at T: its loops are a scan (there the while loop would
+    only cost time); test_falling's stop early."""
+    never = make_env("point_mass", delay=0, episode_length=T)
+    zero = lambda obs: jnp.zeros(obs.shape[:-1] + (2,))
+    key = jax.random.PRNGKey(0)
+    assert not _has_while(lambda k: evaluate_policy(never, zero, k, 4), key)
+    assert not _has_while(lambda k: collect_demos(never, lambda o, kk: zero(o), k, 4,
+                                                  keep_states=False), key)
+    one = lambda obs: jnp.zeros(obs.shape[:-1] + (1,))
+    assert _has_while(lambda k: evaluate_policy(env, one, k, 4), key)
+    assert _has_while(lambda k: collect_demos(env, lambda o, kk: one(o), k, 4,
+                                              keep_states=False), key)

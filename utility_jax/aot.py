@@ -24,9 +24,15 @@ Usage::
 from __future__ import annotations
 
 import os
+import time
 import warnings
 from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from typing import Any, Callable
+
+WAIT_NOTE_S = 60.0
+"""A caller blocked this long on a compile hears of it (``AheadOfTime``'s ``on_wait``), and again
+after each further as long."""
 
 
 class AOTFallbackWarning(UserWarning):
@@ -48,19 +54,37 @@ class Program:
         to trace the next program of the chain with.
       fallbacks: how many calls did not match the compiled argument types and ran through
         ``jax.jit`` instead (a recompile; 0 in a well-formed chain, and tests check it).
+      compile_s: seconds its lower-and-compile took (None until it has ended).
+      waited_s: seconds the caller spent blocked on that compile (0 if it was ready).
     """
 
-    def __init__(self, name: str, jitted: Callable, future: Future, out_info: Any):
+    def __init__(self, name: str, jitted: Callable, future: Future, out_info: Any,
+                 on_wait: Callable[[str, float], None] | None = None):
         """Made by ``AheadOfTime.submit``."""
         self.name = name
         self.out_info = out_info
         self.fallbacks = 0
+        self.compile_s: float | None = None
+        self.waited_s = 0.0
         self._jitted = jitted
         self._future = future
+        self._on_wait = on_wait
 
     def compiled(self):
-        """The compiled executable (waits for the compile; re-raises a compile error)."""
-        return self._future.result()
+        """The compiled executable (waits for the compile; re-raises a compile error). A wait
+        of ``WAIT_NOTE_S`` or more is reported to ``on_wait(name, seconds waited)`` each time."""
+        if self._future.done():
+            return self._future.result()
+        t = time.perf_counter()
+        while True:
+            try:
+                exe = self._future.result(timeout=WAIT_NOTE_S)
+                break
+            except FutureTimeout:
+                if self._on_wait is not None:
+                    self._on_wait(self.name, time.perf_counter() - t)
+        self.waited_s += time.perf_counter() - t
+        return exe
 
     def __call__(self, *args):
         """Run the compiled program on ``args`` (the shapes it was submitted with)."""
@@ -78,10 +102,14 @@ class Program:
 class AheadOfTime:
     """A pool of compile threads for the programs of one stage (see the module docstring)."""
 
-    def __init__(self, workers: int | None = None):
+    def __init__(self, workers: int | None = None,
+                 on_wait: Callable[[str, float], None] | None = None):
         """``workers``: compile threads (``default_workers()`` when None); 0 compiles each
-        program in the calling thread when it is submitted (no overlap, the same results)."""
+        program in the calling thread when it is submitted (no overlap, the same results).
+        ``on_wait(name, seconds)``: told while a program's caller has waited ``WAIT_NOTE_S``
+        seconds or more for its compile (e.g. to log it)."""
         self.workers = default_workers() if workers is None else int(workers)
+        self._on_wait = on_wait
         self._pool = ThreadPoolExecutor(self.workers) if self.workers > 0 else None
         self.programs: list[Program] = []
 
@@ -89,16 +117,28 @@ class AheadOfTime:
         """Trace ``jitted`` (a ``jax.jit`` function) on ``args`` (arrays or
         ``jax.ShapeDtypeStruct`` pytrees) now, and compile it in a worker thread."""
         traced = jitted.trace(*args)
-        compile_ = lambda: traced.lower().compile()
+        prog: Program
+
+        def compile_():
+            t = time.perf_counter()
+            exe = traced.lower().compile()
+            prog.compile_s = time.perf_counter() - t
+            return exe
+
+        fut: Future = Future()
+        prog = Program(name or getattr(jitted, "__name__", "program"), jitted, fut,
+                       traced.out_info, self._on_wait)
         if self._pool is None:
-            fut: Future = Future()
             fut.set_result(compile_())
         else:
-            fut = self._pool.submit(compile_)
-        prog = Program(name or getattr(jitted, "__name__", "program"), jitted, fut,
-                       traced.out_info)
+            prog._future = self._pool.submit(compile_)
         self.programs.append(prog)
         return prog
+
+    def compile_seconds(self) -> dict[str, float]:
+        """Each compiled program's compile seconds by name (``Program.compile_s``; a name
+        submitted twice keeps the later one)."""
+        return {p.name: round(p.compile_s, 2) for p in self.programs if p.compile_s is not None}
 
     @property
     def fallbacks(self) -> int:

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from utility_jax.agents.replay import Transition
-from utility_jax.envs.rollout import until_all_done
+from utility_jax.envs.rollout import stops_early, until_all_done
 
 
 def transition(env_state: Any, action: jax.Array, next_state: Any) -> Transition:
@@ -32,7 +32,8 @@ def transition(env_state: Any, action: jax.Array, next_state: Any) -> Transition
 def evaluate_policy(env: Any, act: Callable[..., jax.Array], key: jax.Array, episodes: int,
                     act_key: jax.Array | None = None) -> dict:
     """Run ``act`` on ``episodes`` fresh episodes (parallel envs) for ``env.episode_length`` steps,
-    or until every one of them has ended (``utility_jax.envs.rollout``: at T > 200).
+    or until every one of them has ended (``utility_jax.envs.rollout``: at T > 200, on tasks
+    whose episodes can end early).
 
     Returns the mean and std of the undiscounted ground-truth (dense) return of the first episode
     of each env (the delayed return equals the dense one, so this is the task's true return), and
@@ -56,7 +57,8 @@ def evaluate_policy(env: Any, act: Callable[..., jax.Array], key: jax.Array, epi
     zeros = jnp.zeros(episodes)
     # Stops once every episode has ended (what follows would add alive = 0 terms only).
     (_, ret, _, length), _ = until_all_done(step, (states, zeros, zeros + 1.0, zeros),
-                                            env.episode_length, lambda c: c[2])
+                                            env.episode_length, lambda c: c[2],
+                                            stops_early(env, env.episode_length))
     return {"eval_return": ret.mean(), "eval_return_std": ret.std(), "eval_length": length.mean()}
 
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 import numbers
 
 import jax
 from brax.envs.base import State, Wrapper
 
 from utility_jax.envs.registry import make_task
+from utility_jax.envs.rollout import episodes_can_end
 from utility_jax.envs.wrappers import (
     AutoReset,
     DelayedReward,
@@ -40,6 +42,13 @@ class TaskEnv(Wrapper):
         self.fresh_reset = fresh_reset
         self.task_kwargs = dict(task_kwargs)
         self.raw_env = raw
+
+    @functools.cached_property
+    def episodes_can_end(self) -> bool:
+        """Whether an episode can end before the time limit (the raw task's ``done`` depends on
+        the state; ``utility_jax.envs.rollout.episodes_can_end``, traced once per env): rollouts
+        of more than 200 steps stop at the last episode's end only then."""
+        return episodes_can_end(self.raw_env)
 
     def reset(self, key: jax.Array) -> State:
         """Initial state of one env from ``key`` (vmap over keys for a batch)."""

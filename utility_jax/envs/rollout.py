@@ -18,6 +18,12 @@ Loops of at most ``SCAN_UP_TO`` steps stay a ``lax.scan``: the while loop compil
 the dev CPU, hopper's vmapped evaluation took 41 s against the scan's 29 s, session 65), and at
 T = 100 most batches have an episode that runs to T, so it would save little there: those
 loops step all T steps, as before session 65.
+
+Tasks whose episodes cannot end before the time limit (halfcheetah, swimmer, reacher, the
+point-mass probe, hopper with ``terminate_when_unhealthy=False``) also keep the scan: there
+the loop would never stop early and costs time (halfcheetah's evaluation ran at 0.77x of the
+scan's speed on an H100, session 66). :func:`episodes_can_end` tells them apart by tracing the
+task's step, and :func:`stops_early` is the choice the callers pass as ``stop``.
 """
 
 from __future__ import annotations
@@ -34,6 +40,49 @@ CHUNK = 25
 """Steps scanned between two checks for a live episode, at most (``chunk_size``)."""
 
 
+def episodes_can_end(env: Any) -> bool:
+    """Whether an episode of ``env`` can end before its time limit: whether the raw task's
+    ``done`` after ``step(reset(key), action)`` depends on the key or the action (it does for
+    hopper, walker2d and ant; halfcheetah's is the constant 0). Decided from the traced program,
+    nothing is run; a constant ``done`` counts as never ending (a task done after every step
+    runs the scan, which is correct, only not faster). ``env``: a ``make_env`` env (its
+    ``raw_env`` is traced, once: ``TaskEnv.episodes_can_end``) or any env with ``reset``,
+    ``step`` and ``action_size``."""
+    cached = getattr(env, "episodes_can_end", None)
+    if isinstance(cached, bool):
+        return cached
+    raw = getattr(env, "raw_env", env)
+
+    def done_after_one_step(key, action):
+        return raw.step(raw.reset(key), action).done
+
+    jaxpr = jax.make_jaxpr(done_after_one_step)(
+        jax.random.PRNGKey(0), jnp.zeros((int(raw.action_size),), jnp.float32)).jaxpr
+    return _depends_on_inputs(jaxpr)
+
+
+def _depends_on_inputs(jaxpr: Any) -> bool:
+    """Whether the (single) output of ``jaxpr`` depends on any of its inputs: a walk back over
+    its equations (an equation's outputs count as depending on all of its inputs)."""
+    inputs = set(jaxpr.invars)
+    needed = {v for v in jaxpr.outvars if not _is_literal(v)}
+    for eqn in reversed(jaxpr.eqns):
+        if any(v in needed for v in eqn.outvars):
+            needed.update(v for v in eqn.invars if not _is_literal(v))
+    return bool(needed & inputs)
+
+
+def _is_literal(v: Any) -> bool:
+    """A constant written into the program (``jax.core.Literal``), not a variable."""
+    return type(v).__name__ == "Literal"
+
+
+def stops_early(env: Any, length: int) -> bool:
+    """The loop of ``length`` steps of ``env`` is a while loop that stops once every episode has
+    ended: ``length > SCAN_UP_TO`` (read at call) and :func:`episodes_can_end`; else a scan."""
+    return length > SCAN_UP_TO and episodes_can_end(env)
+
+
 def chunk_size(length: int, target: int | None = None) -> int:
     """Steps per chunk of a loop of ``length`` steps: the largest divisor of ``length`` that is
     at most ``target`` (default ``CHUNK``)."""
@@ -42,26 +91,30 @@ def chunk_size(length: int, target: int | None = None) -> int:
 
 
 def until_all_done(step: Callable[[Any, jax.Array], Any], carry: Any, length: int,
-                   alive: Callable[[Any], jax.Array]) -> tuple[Any, jax.Array]:
+                   alive: Callable[[Any], jax.Array],
+                   stop: bool | None = None) -> tuple[Any, jax.Array]:
     """``carry = step(carry, t)`` for ``t = 0, 1, ...`` in chunks of ``chunk_size(length)``
     scanned steps while ``t < length`` and, before each chunk, some entry of ``alive(carry)``
-    (the episodes' alive flags, 1 until an episode ends) is above 0; all ``length`` steps when
-    ``length <= SCAN_UP_TO``.
+    (the episodes' alive flags, 1 until an episode ends) is above 0; all ``length`` steps in a
+    scan when ``stop`` is False (the callers pass :func:`stops_early`; None: ``length >
+    SCAN_UP_TO``).
 
     The caller's ``step`` must leave what it returns unchanged for episodes whose alive flag is 0
     (their terms weighted by it), so that stopping early equals ``length`` steps of a scan.
     Returns (the final carry, the number of steps run, an int32 scalar)."""
-    carry, _, t = rows_until_all_done(lambda c, t: (step(c, t), None), carry, length, alive)
+    carry, _, t = rows_until_all_done(lambda c, t: (step(c, t), None), carry, length, alive,
+                                      stop)
     return carry, t
 
 
 def rows_until_all_done(step: Callable[[Any, jax.Array], tuple[Any, Any]], carry: Any,
-                        length: int, alive: Callable[[Any], jax.Array]) -> tuple[Any, Any, Any]:
+                        length: int, alive: Callable[[Any], jax.Array],
+                        stop: bool | None = None) -> tuple[Any, Any, Any]:
     """:func:`until_all_done` for a step that also emits a row per step, ``step(carry, t) ->
     (carry, row)``, like ``lax.scan``'s: returns (the final carry, the rows stacked on a leading
     axis of ``length``, the number of steps run). Rows of the chunks not run are zeros; the
     caller marks them invalid (their alive flag is 0)."""
-    if length <= SCAN_UP_TO:
+    if not (length > SCAN_UP_TO if stop is None else stop):
         carry, rows = jax.lax.scan(step, carry, jnp.arange(length, dtype=jnp.int32))
         return carry, rows, jnp.asarray(length, jnp.int32)
     c = chunk_size(length)

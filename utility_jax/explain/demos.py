@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from utility_jax.agents.sac import SACNets, policy_mode, policy_sample
-from utility_jax.envs.rollout import rows_until_all_done
+from utility_jax.envs.rollout import rows_until_all_done, stops_early
 
 Policy = Callable[[jax.Array, jax.Array], jax.Array]
 """A black-box agent: ``policy(obs[B, O], key) -> action[B, A]`` with actions in ``[-1, 1]``."""
@@ -85,8 +85,8 @@ def collect_demos(env, policy: Policy, key: jax.Array, num_trajectories: int,
       length: steps per trajectory; default ``env.episode_length`` (one full episode).
       keep_states: store the env-state snapshot before every step (needed for restarts).
         Without them the rollout stops once every trajectory has ended
-        (``utility_jax.envs.rollout``, at ``length`` > 200; the rows after it are zeros,
-        valid 0).
+        (``utility_jax.envs.rollout``, at ``length`` > 200 on tasks whose episodes can end
+        early; the rows after it are zeros, valid 0).
     """
     length = int(env.episode_length if length is None else length)
     k_reset, k_act = jax.random.split(key)
@@ -113,7 +113,7 @@ def collect_demos(env, policy: Policy, key: jax.Array, num_trajectories: int,
         # Without snapshots nothing needs the steps after the last episode's end: they are not
         # run, and their rows are zeros (valid 0, as the scan's would be).
         _, out, _ = rows_until_all_done(lambda c, t: body(c, keys[t]), (state0, alive0), length,
-                                        lambda c: c[1])
+                                        lambda c: c[1], stops_early(env, length))
     # scan stacks along axis 0 = time; demonstrations are [m, T, ...].
     out = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), out)
     return Demos(**out)

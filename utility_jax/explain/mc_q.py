@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import optax
 
 from utility_jax.agents.networks import MLP
-from utility_jax.envs.rollout import until_all_done
+from utility_jax.envs.rollout import stops_early, until_all_done
 from utility_jax.envs.snapshot import restore
 from utility_jax.explain.demos import Demos, PolicyFn, collect_demos
 
@@ -241,8 +241,10 @@ def mc_returns(env, policy_fn: PolicyFn, policy_params, states, actions: jax.Arr
         b = a0.shape[0]
         init = (st, jnp.ones((b,), jnp.float32), jnp.zeros((b,), jnp.float32),
                 jnp.ones((), jnp.float32))
-        # Stops once every rollout has ended (utility_jax.envs.rollout, horizon > 200).
-        (_, _, ret, _), _ = until_all_done(body, init, horizon, lambda c: c[1])
+        # Stops once every rollout has ended (utility_jax.envs.rollout: horizon > 200, on tasks
+        # whose episodes can end early).
+        (_, _, ret, _), _ = until_all_done(body, init, horizon, lambda c: c[1],
+                                           stops_early(env, horizon))
         return ret
 
     if rollout_batch <= 0 or rollout_batch >= w:

@@ -372,7 +372,10 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
              keys: jax.Array, hp: ExplainHParams, batched: bool) -> list[Explanation]:
     """``_explain_with`` and a pool of compile threads, whose unstarted compiles are dropped if
     the stage fails or is interrupted."""
-    with AheadOfTime(cfg.compile_workers) as aot:
+    def on_wait(name: str, waited: float) -> None:
+        _log(f"waiting for the compile of {name} ({waited:.0f} s so far)", cfg.progress)
+
+    with AheadOfTime(cfg.compile_workers, on_wait=on_wait) as aot:
         return _explain_with(aot, env, policy_fn, actors, cfg, out_dirs, keys, hp, batched)
 
 
@@ -511,6 +514,10 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
         for i in range(done, n_it):
             st, m = p_iter(st, demos, hp.irl)
             recs = _per_seed(m, S)
+            if i == done:
+                _log(f"ML-IRL iteration {i + 1}/{n_it} done {time.perf_counter() - t:.0f} s "
+                     f"after ML-IRL began (of which {p_init.waited_s + p_iter.waited_s:.0f} s "
+                     f"waiting for its compiles)", cfg.progress)
             for f, hist, rec in zip(files, histories, recs, strict=True):
                 hist.append(rec)
                 f.write(json.dumps(rec) + "\n")
@@ -598,6 +605,7 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
         metrics.update(times)
         metrics["batched_seeds"] = S
         metrics["aot_fallbacks"] = aot.fallbacks
+        metrics.update({f"compile_s_{k}": v for k, v in aot.compile_seconds().items()})
         report.write_explanation_json(
             out / "explanation.json", task=str(getattr(env, "task", "?")), pairs=ex.pairs,
             demos=_seed(demos, i), r_hat_scaled=r_hat_scaled[i], metrics=metrics,
