@@ -69,11 +69,13 @@ def test_an_error_inside_the_pool_drops_the_compiles_not_yet_started():
 
 def test_a_blocked_caller_is_told_and_the_compile_times_are_kept(monkeypatch):
     """A call that waits on its compile reports the wait to ``on_wait`` every WAIT_NOTE_S
-    seconds, and the program keeps its compile and wait times."""
+    seconds, ``on_compiled`` hears of the compile's end, and the program keeps its compile and
+    wait times."""
     monkeypatch.setattr(aot_mod, "WAIT_NOTE_S", 0.02)
-    notes = []
+    notes, compiled = [], []
     release = threading.Event()
-    with AheadOfTime(1, on_wait=lambda name, s: notes.append((name, s))) as aot:
+    with AheadOfTime(1, on_wait=lambda name, s: notes.append((name, s)),
+                     on_compiled=lambda name, s: compiled.append((name, s))) as aot:
         aot._pool.submit(release.wait)  # the only compile thread is busy until released
         prog = aot.submit(jax.jit(lambda x: x * 2.0), jnp.ones(3), name="double")
         threading.Timer(0.2, release.set).start()
@@ -83,6 +85,7 @@ def test_a_blocked_caller_is_told_and_the_compile_times_are_kept(monkeypatch):
     assert notes[-1][1] >= 0.02 and prog.waited_s >= 0.15
     assert prog.compile_s is not None and aot.compile_seconds() == {
         "double": round(prog.compile_s, 2)}
+    assert compiled == [("double", prog.compile_s)]  # told once, as the compile ended
     waited, n_notes = prog.waited_s, len(notes)
     prog(jnp.ones(3))  # compiled now: no wait, no note
     assert prog.waited_s == waited and len(notes) == n_notes

@@ -103,13 +103,16 @@ class AheadOfTime:
     """A pool of compile threads for the programs of one stage (see the module docstring)."""
 
     def __init__(self, workers: int | None = None,
-                 on_wait: Callable[[str, float], None] | None = None):
+                 on_wait: Callable[[str, float], None] | None = None,
+                 on_compiled: Callable[[str, float], None] | None = None):
         """``workers``: compile threads (``default_workers()`` when None); 0 compiles each
         program in the calling thread when it is submitted (no overlap, the same results).
         ``on_wait(name, seconds)``: told while a program's caller has waited ``WAIT_NOTE_S``
-        seconds or more for its compile (e.g. to log it)."""
+        seconds or more for its compile (e.g. to log it). ``on_compiled(name, seconds)``: told
+        (from the compiling thread) as each compile ends."""
         self.workers = default_workers() if workers is None else int(workers)
         self._on_wait = on_wait
+        self._on_compiled = on_compiled
         self._pool = ThreadPoolExecutor(self.workers) if self.workers > 0 else None
         self.programs: list[Program] = []
 
@@ -123,6 +126,8 @@ class AheadOfTime:
             t = time.perf_counter()
             exe = traced.lower().compile()
             prog.compile_s = time.perf_counter() - t
+            if self._on_compiled is not None:
+                self._on_compiled(prog.name, prog.compile_s)
             return exe
 
         fut: Future = Future()

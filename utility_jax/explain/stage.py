@@ -320,6 +320,10 @@ def _fmt(recs: list[dict], name: str, spec: str = ".2f") -> str:
 
 
 IRL_PROGRESS = "irl_progress"
+
+COMPILE_NOTE_S = 10.0
+"""A program whose compile took this long or longer is logged as its compile ends (the GPU's
+T = 1000 programs took 35-153 s each, session 66)."""
 """The folder (in the first seed's output folder) of ML-IRL's state during the stage."""
 
 
@@ -375,7 +379,11 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
     def on_wait(name: str, waited: float) -> None:
         _log(f"waiting for the compile of {name} ({waited:.0f} s so far)", cfg.progress)
 
-    with AheadOfTime(cfg.compile_workers, on_wait=on_wait) as aot:
+    def on_compiled(name: str, seconds: float) -> None:
+        if seconds >= COMPILE_NOTE_S:
+            _log(f"compiled {name} in {seconds:.0f} s", cfg.progress)
+
+    with AheadOfTime(cfg.compile_workers, on_wait=on_wait, on_compiled=on_compiled) as aot:
         return _explain_with(aot, env, policy_fn, actors, cfg, out_dirs, keys, hp, batched)
 
 
