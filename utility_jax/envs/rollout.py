@@ -19,7 +19,7 @@ the dev CPU, hopper's vmapped evaluation took 41 s against the scan's 29 s, sess
 T = 100 most batches have an episode that runs to T, so it would save little there: those
 loops step all T steps, as before session 65.
 
-Tasks whose episodes cannot end before the time limit (halfcheetah, swimmer, reacher, the
+Tasks whose episodes cannot end before the time limit (halfcheetah, reacher, pusher, the
 point-mass probe, hopper with ``terminate_when_unhealthy=False``) also keep the scan: there
 the loop would never stop early and costs time (halfcheetah's evaluation ran at 0.77x of the
 scan's speed on an H100, session 66). :func:`episodes_can_end` tells them apart by tracing the
