@@ -32,6 +32,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+from jax.extend.core import Literal
 
 SCAN_UP_TO = 200
 """Loops of at most this many steps are a plain ``lax.scan`` of all of them (module docstring)."""
@@ -73,8 +74,9 @@ def _depends_on_inputs(jaxpr: Any) -> bool:
 
 
 def _is_literal(v: Any) -> bool:
-    """A constant written into the program (``jax.core.Literal``), not a variable."""
-    return type(v).__name__ == "Literal"
+    """A constant written into the program (``jax.extend.core.Literal``, unhashable), not a
+    variable."""
+    return isinstance(v, Literal)
 
 
 def stops_early(env: Any, length: int) -> bool:
