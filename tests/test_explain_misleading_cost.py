@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -58,6 +60,40 @@ def test_level_is_nonnegative_and_top_k_is_sorted_and_maximal():
     # Fewer valid pairs than K: the extra entries are flagged.
     few = top_k_pairs(lv, obs, act, jnp.zeros(n).at[:4].set(1.0), 10, cfg.top_k)
     np.testing.assert_array_equal(np.asarray(few.ok), [1, 1, 1, 1, 0, 0, 0])
+
+
+def test_pairs_scored_in_batches_give_the_levels_of_all_at_once():
+    # lax.map over batches of 7 of 60 pairs (a remainder of 4): the same levels, Q values and
+    # best actions as one batch, and no buffer over one batch's pairs x candidates.
+    n, O = 60, 3
+    obs = jax.random.normal(jax.random.PRNGKey(0), (n, O))
+    act = jax.random.uniform(jax.random.PRNGKey(1), (n, 2), minval=-1.0, maxval=1.0)
+    feat = jax.random.normal(jax.random.PRNGKey(4), (n, 1))
+    mlp = MLP((16, 16), 1)
+    params = mlp.init(jax.random.PRNGKey(2), jnp.zeros((1, O + 2 + 1)))
+    q_apply = lambda p, o, a, f: mlp.apply(p, jnp.concatenate([o, a, f], -1))[..., 0]
+    base = dict(top_k=5, policy_candidates=4, uniform_candidates=8, ascent_starts=2,
+                ascent_steps=5)
+
+    def levels(pair_batch):
+        cfg = MisleadingConfig(pair_batch=pair_batch, **base)
+        return jax.jit(lambda k: misleading_level(q_apply, params, obs, act, feat, k,
+                                                  _uniform_policy, None, cfg))(
+            jax.random.PRNGKey(3))
+
+    whole, batched = levels(0), levels(7)
+    for name in ("level", "q_action", "q_best", "best_action"):
+        np.testing.assert_allclose(np.asarray(getattr(batched, name)),
+                                   np.asarray(getattr(whole, name)), rtol=1e-5, atol=1e-6,
+                                   err_msg=name)
+    # The batched program holds no [n, candidates, hidden] activation.
+    cfg7 = MisleadingConfig(pair_batch=7, **base)
+    hlo = jax.jit(lambda k: misleading_level(q_apply, params, obs, act, feat, k, _uniform_policy,
+                                             None, cfg7)).lower(jax.random.PRNGKey(3)).as_text()
+    assert not re.search(r"tensor<60x(1x)?13x16x", hlo)
+    assert re.search(r"tensor<7x(1x)?13x16x", hlo)
+    with pytest.raises(ValueError, match="must be >= 0"):
+        MisleadingConfig(pair_batch=-1).validate()
 
 
 def test_level_with_known_q_finds_the_best_action():

@@ -43,13 +43,19 @@ class MisleadingConfig:
     """Best candidates per pair refined by gradient ascent on a' (0: no ascent)."""
     ascent_steps: int = 10
     """Normalised gradient-ascent steps per start."""
+    pair_batch: int = 2048
+    """Pairs whose candidates are scored at once (``lax.map``'s batch; 0: all at once). Q_omega's
+    activations for a batch are pairs x candidates x hidden width x ensemble members: at T = 1000
+    all 10,000 pairs of 10 demonstrations at once asked a 39 GiB buffer of an H100 for 5 seeds
+    (session 67), 2,048 keep it near 8 GiB. Smaller batches change no value, only the order of
+    the XLA loop."""
 
     def validate(self) -> "MisleadingConfig":
         """Raise ValueError for an impossible configuration."""
         if self.top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {self.top_k}")
         if min(self.policy_candidates, self.uniform_candidates, self.ascent_starts,
-               self.ascent_steps) < 0:
+               self.ascent_steps, self.pair_batch) < 0:
             raise ValueError("candidate counts must be >= 0")
         if self.ascent_starts > 1 + self.policy_candidates + self.uniform_candidates:
             raise ValueError("ascent_starts exceeds the number of candidates")
@@ -119,38 +125,49 @@ def misleading_level(q_apply: QApply, q_params, obs: jax.Array, action: jax.Arra
         cands.append(jax.random.uniform(k_uni, (n, cfg.uniform_candidates, A), minval=-1.0,
                                         maxval=1.0))
     cands = jnp.clip(jnp.concatenate(cands, axis=1), -1.0, 1.0)  # [N, C, A]
-    C = cands.shape[1]
 
-    def q_of(a):  # a: [N, C', A] -> [N, C']
-        c = a.shape[1]
-        o = jnp.broadcast_to(obs[:, None], (n, c, obs.shape[-1]))
-        f = jnp.broadcast_to(feat[:, None], (n, c, feat.shape[-1]))
-        return q_apply(q_params, o, a, f)
+    def score(xs):  # one batch of pairs: obs [B, O], feat [B, E], candidates [B, C, A]
+        o_b, f_b, c_b = xs
+        b = o_b.shape[0]
 
-    q_c = q_of(cands)
-    q_a = q_c[:, 0]
-    best_q = jnp.max(q_c, axis=1)
-    best_a = jnp.take_along_axis(cands, jnp.argmax(q_c, axis=1)[:, None, None], axis=1)[:, 0]
+        def q_of(a):  # a: [B, C', A] -> [B, C']
+            c = a.shape[1]
+            o = jnp.broadcast_to(o_b[:, None], (b, c, o_b.shape[-1]))
+            f = jnp.broadcast_to(f_b[:, None], (b, c, f_b.shape[-1]))
+            return q_apply(q_params, o, a, f)
 
-    if cfg.ascent_starts > 0 and cfg.ascent_steps > 0:
-        _, top = jax.lax.top_k(q_c, cfg.ascent_starts)
-        start = jnp.take_along_axis(cands, top[..., None], axis=1)  # [N, S, A]
-        grad_q = jax.grad(lambda a: jnp.sum(q_of(a)))
+        q_c = q_of(c_b)
+        q_a = q_c[:, 0]
+        best_q = jnp.max(q_c, axis=1)
+        best_a = jnp.take_along_axis(c_b, jnp.argmax(q_c, axis=1)[:, None, None], axis=1)[:, 0]
 
-        def body(carry, _):
-            a, qb, ab = carry
-            g = grad_q(a)
-            g = g / (jnp.linalg.norm(g, axis=-1, keepdims=True) + 1e-12)
-            a = jnp.clip(a + hp.ascent_step_size * g, -1.0, 1.0)
-            q = q_of(a)
-            qm = jnp.max(q, axis=1)
-            am = jnp.take_along_axis(a, jnp.argmax(q, axis=1)[:, None, None], axis=1)[:, 0]
-            better = qm > qb
-            return (a, jnp.where(better, qm, qb), jnp.where(better[:, None], am, ab)), None
+        if cfg.ascent_starts > 0 and cfg.ascent_steps > 0:
+            _, top = jax.lax.top_k(q_c, cfg.ascent_starts)
+            start = jnp.take_along_axis(c_b, top[..., None], axis=1)  # [B, S, A]
+            grad_q = jax.grad(lambda a: jnp.sum(q_of(a)))
 
-        (_, best_q, best_a), _ = jax.lax.scan(body, (start, best_q, best_a), None,
-                                              length=cfg.ascent_steps)
-    del C
+            def body(carry, _):
+                a, qb, ab = carry
+                g = grad_q(a)
+                g = g / (jnp.linalg.norm(g, axis=-1, keepdims=True) + 1e-12)
+                a = jnp.clip(a + hp.ascent_step_size * g, -1.0, 1.0)
+                q = q_of(a)
+                qm = jnp.max(q, axis=1)
+                am = jnp.take_along_axis(a, jnp.argmax(q, axis=1)[:, None, None], axis=1)[:, 0]
+                better = qm > qb
+                return (a, jnp.where(better, qm, qb), jnp.where(better[:, None], am, ab)), None
+
+            (_, best_q, best_a), _ = jax.lax.scan(body, (start, best_q, best_a), None,
+                                                  length=cfg.ascent_steps)
+        return q_a, best_q, best_a
+
+    if cfg.pair_batch and n > cfg.pair_batch:
+        # Each pair's candidates and ascent are its own, so batches of pairs change no value.
+        rows = jax.lax.map(lambda x: tuple(y[0] for y in score(tuple(z[None] for z in x))),
+                           (obs, feat, cands), batch_size=cfg.pair_batch)
+        q_a, best_q, best_a = rows
+    else:
+        q_a, best_q, best_a = score((obs, feat, cands))
     # >= 0 by construction: a itself is a candidate and the ascent only keeps improvements.
     return MisleadingLevels(level=best_q - q_a, best_action=best_a,
                             q_action=q_a, q_best=best_q)
