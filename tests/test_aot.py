@@ -75,7 +75,7 @@ def test_a_blocked_caller_is_told_and_the_compile_times_are_kept(monkeypatch):
     notes, compiled = [], []
     release = threading.Event()
     with AheadOfTime(1, on_wait=lambda name, s: notes.append((name, s)),
-                     on_compiled=lambda name, s: compiled.append((name, s))) as aot:
+                     on_compiled=lambda p: compiled.append((p.name, p.compile_s))) as aot:
         aot._pool.submit(release.wait)  # the only compile thread is busy until released
         prog = aot.submit(jax.jit(lambda x: x * 2.0), jnp.ones(3), name="double")
         threading.Timer(0.2, release.set).start()
@@ -89,3 +89,26 @@ def test_a_blocked_caller_is_told_and_the_compile_times_are_kept(monkeypatch):
     waited, n_notes = prog.waited_s, len(notes)
     prog(jnp.ones(3))  # compiled now: no wait, no note
     assert prog.waited_s == waited and len(notes) == n_notes
+
+
+def test_a_program_that_would_not_fit_in_free_device_memory_raises_its_remedy(monkeypatch):
+    """XLA's memory analysis is kept per program; a run needing more than the device has free
+    raises ``DeviceMemoryError`` naming the program, the sizes and its hint, before it runs;
+    with room, or where the backend reports no memory (the CPU), it runs."""
+    from utility_jax.errors import DeviceMemoryError
+
+    monkeypatch.setattr(aot_mod, "MEMORY_CHECK_MIN_BYTES", 0)
+    with AheadOfTime(1) as aot:
+        prog = aot.submit(jax.jit(lambda x: jnp.tile(x, 1000)), jnp.ones(256),
+                          name="tile", hint="Use smaller tiles.")
+        prog.compiled()
+        assert prog.memory is not None and prog.memory["output"] == 4 * 256 * 1000
+        assert prog.run_bytes >= 4 * 256 * 1000
+        assert aot.memory_gib()["tile"] == round(prog.run_bytes / 2**30, 3)
+        monkeypatch.setattr(aot_mod, "device_memory", lambda: (2**20 + 10, 2**20))
+        with pytest.raises(DeviceMemoryError, match=r"'tile' needs 0\.00 GiB.*Use smaller tiles"):
+            prog(jnp.ones(256))
+        monkeypatch.setattr(aot_mod, "device_memory", lambda: (2**30, 2**20))
+        assert prog(jnp.ones(256)).shape == (256_000,)
+        monkeypatch.setattr(aot_mod, "device_memory", lambda: None)
+        assert prog(jnp.ones(256)).shape == (256_000,)

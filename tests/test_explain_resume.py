@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 from test_explain_batched import _setup
 
+from utility_jax import aot
 from utility_jax.checkpoint import latest_checkpoint, read_meta
+from utility_jax.errors import DeviceMemoryError
 from utility_jax.explain import run_explanation_batched, stage
 
 
@@ -69,6 +71,31 @@ def test_an_explanation_cut_inside_ml_irl_resumes_to_the_uninterrupted_result(tm
         got = [json.loads(x) for x in (d / "irl_metrics.jsonl").read_text().splitlines()]
         want = [json.loads(x) for x in (f / "irl_metrics.jsonl").read_text().splitlines()]
         assert got == want and len(got) == n_it
+
+
+def test_a_stage_out_of_device_memory_after_ml_irl_goes_on_after_ml_irl(tmp_path, monkeypatch):
+    """The misleading level's program finding too little free device memory raises
+    ``DeviceMemoryError`` with its remedy; ML-IRL's state was saved after its last iteration (no
+    timed save came before: irl_checkpoint_s is large), so the stage run again skips ML-IRL."""
+    env, cfg, policy_fn, actors, keys = _setup()
+    cfg = dataclasses.replace(cfg, irl_checkpoint_s=1e9, viewer=False, progress=False)
+    n_it = cfg.irl.sac.num_chunks
+    dirs = [tmp_path / f"seed{i}" for i in range(2)]
+    real = aot.Program.check_memory
+
+    def full_device(self):
+        if self.name == "misleading":
+            raise DeviceMemoryError(f"program {self.name!r} needs more. {self.hint}")
+        real(self)
+
+    monkeypatch.setattr(aot.Program, "check_memory", full_device)
+    with pytest.raises(DeviceMemoryError, match="--misleading-pair-batch N .*now 32"):
+        run_explanation_batched(env, policy_fn, actors, cfg, dirs, keys)
+    ckpt = latest_checkpoint(dirs[0] / stage.IRL_PROGRESS)
+    assert ckpt is not None and read_meta(ckpt)["index"] == n_it
+    monkeypatch.setattr(aot.Program, "check_memory", real)
+    again = run_explanation_batched(env, policy_fn, actors, cfg, dirs, keys)
+    assert again[0].metrics["irl_resumed_after"] == n_it
 
 
 def test_irl_checkpoint_s_is_validated():

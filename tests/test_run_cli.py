@@ -167,6 +167,34 @@ def test_theta_lr_is_validated_recorded_and_reaches_the_hyperparameters(tmp_path
     assert hp.budget.shape == (3,) and hp.dual_lr.shape == (3,)
 
 
+def test_misleading_pair_batch_is_validated_and_reaches_the_explain_config(tmp_path,
+                                                                          monkeypatch):
+    """--misleading-pair-batch N is the explanation's MisleadingConfig.pair_batch (the
+    preset's without it); a negative value is refused before anything runs."""
+    from utility_jax import pipeline
+    from utility_jax.pipeline import PipelineConfig, explain_config
+    from utility_jax.presets import agent_preset, improve_preset
+
+    with pytest.raises(SystemExit, match="--misleading-pair-batch must be >= 0"):
+        run.main(TINY + ["--out", str(tmp_path), "--name", "neg", "--misleading-pair-batch",
+                         "-1"])
+    assert not (tmp_path / "neg").exists()
+    seen = []
+
+    def stop(env, pcfg, *a, **k):
+        seen.append(pcfg)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "run_after_agent", stop)
+    with pytest.raises(KeyboardInterrupt):
+        run.main(PIPE + ["--out", str(tmp_path), "--name", "pb", "--misleading-pair-batch", "5"])
+    assert seen[0].misleading_pair_batch == 5
+    assert explain_config(seen[0]).misleading.pair_batch == 5
+    base = PipelineConfig(agent=agent_preset("sac", "tiny"), explain_preset="tiny",
+                          improve=improve_preset("tiny"))
+    assert explain_config(base).misleading.pair_batch == 32  # the tiny preset's
+
+
 def test_critic_warmup_updates_is_validated_recorded_and_reaches_the_improve_config(tmp_path):
     """--critic-warmup-updates < 0 is refused before any work; a given value is in config.json
     and in the improvement stage's ImproveConfig (None keeps the preset's 0)."""

@@ -30,9 +30,43 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 from typing import Any, Callable
 
+import jax
+
+from utility_jax.errors import DeviceMemoryError
+
 WAIT_NOTE_S = 60.0
 """A caller blocked this long on a compile hears of it (``AheadOfTime``'s ``on_wait``), and again
 after each further as long."""
+
+
+MEMORY_CHECK_MIN_BYTES = 2**30
+"""A program whose temporaries and outputs reach this many bytes checks, before each run, that
+the device has them free (``Program.__call__``); smaller ones skip the check."""
+
+
+def device_memory() -> tuple[int, int] | None:
+    """(bytes the default device's allocator may hold, bytes it holds now), or None where the
+    backend does not tell (the CPU)."""
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # noqa: BLE001 - a backend without memory statistics
+        return None
+    if not stats or "bytes_limit" not in stats:
+        return None
+    return int(stats["bytes_limit"]), int(stats.get("bytes_in_use", 0))
+
+
+def program_memory(exe: Any) -> dict[str, int] | None:
+    """A compiled executable's device bytes from XLA's memory analysis (temporaries, outputs,
+    outputs aliased to donated arguments, arguments), or None where the backend has none."""
+    try:
+        m = exe.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend analyses memory
+        return None
+    if m is None:
+        return None
+    return {"temp": int(m.temp_size_in_bytes), "output": int(m.output_size_in_bytes),
+            "alias": int(m.alias_size_in_bytes), "argument": int(m.argument_size_in_bytes)}
 
 
 class AOTFallbackWarning(UserWarning):
@@ -56,12 +90,16 @@ class Program:
         ``jax.jit`` instead (a recompile; 0 in a well-formed chain, and tests check it).
       compile_s: seconds its lower-and-compile took (None until it has ended).
       waited_s: seconds the caller spent blocked on that compile (0 if it was ready).
+      memory: its device bytes (``program_memory``; None until compiled, or where unknown).
+      hint: what to tell the user when it would not fit in the device's free memory.
     """
 
     def __init__(self, name: str, jitted: Callable, future: Future, out_info: Any,
-                 on_wait: Callable[[str, float], None] | None = None):
+                 on_wait: Callable[[str, float], None] | None = None, hint: str = ""):
         """Made by ``AheadOfTime.submit``."""
         self.name = name
+        self.hint = hint
+        self.memory: dict[str, int] | None = None
         self.out_info = out_info
         self.fallbacks = 0
         self.compile_s: float | None = None
@@ -86,9 +124,36 @@ class Program:
         self.waited_s += time.perf_counter() - t
         return exe
 
+    @property
+    def run_bytes(self) -> int | None:
+        """Device bytes a run allocates beyond its arguments: temporaries and the outputs not
+        aliased to donated arguments (None where unknown)."""
+        m = self.memory
+        return None if m is None else m["temp"] + m["output"] - m["alias"]
+
+    def check_memory(self) -> None:
+        """Raise ``DeviceMemoryError`` when a run would need more than the device has free now
+        (an XLA out-of-memory error otherwise, after the programs before it have run)."""
+        need = self.run_bytes
+        if need is None or need < MEMORY_CHECK_MIN_BYTES:
+            return
+        dev = device_memory()
+        if dev is None:
+            return
+        limit, used = dev
+        if need > limit - used:
+            gib = 2.0**30
+            raise DeviceMemoryError(
+                f"program {self.name!r} needs {need / gib:.2f} GiB of device memory for its "
+                f"temporaries and outputs, but {(limit - used) / gib:.2f} GiB of the device's "
+                f"{limit / gib:.2f} GiB are free ({used / gib:.2f} GiB hold the arrays alive "
+                f"now). {self.hint}".rstrip())
+
     def __call__(self, *args):
-        """Run the compiled program on ``args`` (the shapes it was submitted with)."""
+        """Run the compiled program on ``args`` (the shapes it was submitted with), after
+        ``check_memory``."""
         exe = self.compiled()
+        self.check_memory()
         try:
             return exe(*args)
         except TypeError as e:  # argument structure or types differ from the submitted ones
@@ -104,7 +169,7 @@ class AheadOfTime:
 
     def __init__(self, workers: int | None = None,
                  on_wait: Callable[[str, float], None] | None = None,
-                 on_compiled: Callable[[str, float], None] | None = None):
+                 on_compiled: Callable[["Program"], None] | None = None):
         """``workers``: compile threads (``default_workers()`` when None); 0 compiles each
         program in the calling thread when it is submitted (no overlap, the same results).
         ``on_wait(name, seconds)``: told while a program's caller has waited ``WAIT_NOTE_S``
@@ -116,9 +181,11 @@ class AheadOfTime:
         self._pool = ThreadPoolExecutor(self.workers) if self.workers > 0 else None
         self.programs: list[Program] = []
 
-    def submit(self, jitted: Callable, *args: Any, name: str | None = None) -> Program:
+    def submit(self, jitted: Callable, *args: Any, name: str | None = None,
+               hint: str = "") -> Program:
         """Trace ``jitted`` (a ``jax.jit`` function) on ``args`` (arrays or
-        ``jax.ShapeDtypeStruct`` pytrees) now, and compile it in a worker thread."""
+        ``jax.ShapeDtypeStruct`` pytrees) now, and compile it in a worker thread. ``hint``: the
+        remedy a ``DeviceMemoryError`` of this program names."""
         traced = jitted.trace(*args)
         prog: Program
 
@@ -126,13 +193,14 @@ class AheadOfTime:
             t = time.perf_counter()
             exe = traced.lower().compile()
             prog.compile_s = time.perf_counter() - t
+            prog.memory = program_memory(exe)
             if self._on_compiled is not None:
-                self._on_compiled(prog.name, prog.compile_s)
+                self._on_compiled(prog)
             return exe
 
         fut: Future = Future()
         prog = Program(name or getattr(jitted, "__name__", "program"), jitted, fut,
-                       traced.out_info, self._on_wait)
+                       traced.out_info, self._on_wait, hint)
         if self._pool is None:
             fut.set_result(compile_())
         else:
@@ -144,6 +212,11 @@ class AheadOfTime:
         """Each compiled program's compile seconds by name (``Program.compile_s``; a name
         submitted twice keeps the later one)."""
         return {p.name: round(p.compile_s, 2) for p in self.programs if p.compile_s is not None}
+
+    def memory_gib(self) -> dict[str, float]:
+        """Each compiled program's ``run_bytes`` in GiB by name, where the backend tells."""
+        return {p.name: round(p.run_bytes / 2.0**30, 3) for p in self.programs
+                if p.run_bytes is not None}
 
     @property
     def fallbacks(self) -> int:

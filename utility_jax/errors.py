@@ -11,3 +11,7 @@ class CheckpointError(RuntimeError):
 
 class RunDirError(ValueError):
     """A run directory that belongs to another task/configuration, or is otherwise unusable."""
+
+
+class DeviceMemoryError(RuntimeError):
+    """A compiled program needs more device memory than is free where it is about to run."""

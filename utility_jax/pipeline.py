@@ -164,6 +164,9 @@ class PipelineConfig:
     0: r_hat = 0 at the start)."""
     irl_alpha: float | None = None
     """Fixed temperature of ML-IRL's inner SAC (None: IRLHParams's default, 1.0)."""
+    misleading_pair_batch: int | None = None
+    """Demonstration pairs scored at once by the misleading level (None: the explanation
+    preset's `MisleadingConfig.pair_batch`; memory only, the values are the same)."""
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -249,6 +252,24 @@ def explain_hparams(cfg: PipelineConfig):
     return hp._replace(irl=irl)
 
 
+def explain_config(cfg: PipelineConfig):
+    """The explanation stage's ExplainConfig: ``cfg.explain_preset``'s, with progress lines and
+    ``cfg.irl_iterations``, ``cfg.irl_objective`` and ``cfg.misleading_pair_batch`` where
+    given."""
+    from utility_jax.explain import explain_preset
+
+    ecfg = dataclasses.replace(explain_preset(cfg.explain_preset), progress=True)
+    if cfg.irl_iterations is not None:
+        ecfg = dataclasses.replace(ecfg, irl=ecfg.irl.with_iterations(cfg.irl_iterations))
+    if cfg.irl_objective is not None:
+        ecfg = dataclasses.replace(ecfg, irl=dataclasses.replace(ecfg.irl,
+                                                                 objective=cfg.irl_objective))
+    if cfg.misleading_pair_batch is not None:
+        ecfg = dataclasses.replace(ecfg, misleading=dataclasses.replace(
+            ecfg.misleading, pair_batch=int(cfg.misleading_pair_batch)))
+    return ecfg
+
+
 def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: int, seeds: int,
                  log) -> list:
     """The explanation of every seed's agent (loaded when already on disk). The agent is a black
@@ -258,17 +279,12 @@ def _explain_all(env, cfg: PipelineConfig, run_dir: Path, ts, agent, *, seed: in
     carried none. The stage's log lines (one per part, one per tenth of ML-IRL) print with or
     without progress bars: they are what a device call's log keeps of a stage it cut short."""
     from utility_jax.agents.algos import actor_params, policy_fn
-    from utility_jax.explain import explain_preset, load_explanation, run_explanation_batched
+    from utility_jax.explain import load_explanation, run_explanation_batched
 
     if cfg.demo_policy not in DEMO_POLICIES:
         raise ValueError(f"unknown demo policy {cfg.demo_policy!r}; choose one of "
                          f"{', '.join(DEMO_POLICIES)}")
-    ecfg = dataclasses.replace(explain_preset(cfg.explain_preset), progress=True)
-    if cfg.irl_iterations is not None:
-        ecfg = dataclasses.replace(ecfg, irl=ecfg.irl.with_iterations(cfg.irl_iterations))
-    if cfg.irl_objective is not None:
-        ecfg = dataclasses.replace(ecfg, irl=dataclasses.replace(ecfg.irl,
-                                                                 objective=cfg.irl_objective))
+    ecfg = explain_config(cfg)
     outs = [run_dir / "explain" / f"seed{seed + i}" for i in range(seeds)]
     explanations: list = [None] * seeds
     for i, out in enumerate(outs):

@@ -138,6 +138,11 @@ class RunArgs:
     lower: a more deterministic pi_hat for the same r_hat). The improvement stage still starts
     at --improve-init-alpha's value: give both to start it at pi_hat's temperature. Kept by
     --resume and a run from a bundle (the explanation was made with it)."""
+    misleading_pair_batch: Optional[int] = None
+    """Demonstration pairs whose misleading levels are computed at once (default
+    MisleadingConfig.pair_batch, 2048; 0: all at once). Changes memory, not values: at T = 1000
+    all 10,000 pairs of 10 demonstrations at once need about 39 GiB for 5 seeds; lower it when
+    the stage says the program "misleading" needs more device memory than is free."""
     agent_only: bool = False
     """Run only the agent and evaluate stages. A resumed --agent-only run stays one unless
     --no-agent-only is given, which goes on to the explanation and improvement stages."""
@@ -365,6 +370,9 @@ def main(argv: list[str] | None = None) -> Path:
                          f"{args.irl_reward_init_scale}); 0 starts r_hat at 0")
     if args.irl_alpha is not None and not args.irl_alpha > 0:
         raise SystemExit(f"--irl-alpha must be > 0 (got {args.irl_alpha})")
+    if args.misleading_pair_batch is not None and args.misleading_pair_batch < 0:
+        raise SystemExit("--misleading-pair-batch must be >= 0 (got "
+                         f"{args.misleading_pair_batch}); 0 scores all pairs at once")
     if args.theta_lr is not None and not args.theta_lr >= 0:
         raise SystemExit(f"--theta-lr must be >= 0 (got {args.theta_lr}); 0 freezes the shaping")
     if args.critic_warmup_updates is not None and args.critic_warmup_updates < 0:
@@ -524,7 +532,8 @@ def main(argv: list[str] | None = None) -> Path:
                           irl_objective=args.irl_objective,
                           irl_reward_lr=args.irl_reward_lr,
                           irl_reward_init_scale=args.irl_reward_init_scale,
-                          irl_alpha=args.irl_alpha)
+                          irl_alpha=args.irl_alpha,
+                          misleading_pair_batch=args.misleading_pair_batch)
     out = run_after_agent(env, pcfg, run_dir, ts, seed=args.seed, seeds=args.seeds,
                           progress=args.progress, checkpoint_every=args.checkpoint_every,
                           mesh=mesh)

@@ -6,8 +6,8 @@ agents (actors stacked on a seed axis) at once, every program vmapped over the s
 step is one jitted program (compiled once); the only Python loop is the host loop over ML-IRL
 iterations (one jitted iteration each, with the state donated), which prints progress and writes
 ``irl_metrics.jsonl``. After an iteration that ends ``ExplainConfig.irl_checkpoint_s`` seconds or
-more after the last save, ML-IRL's state is saved under the first seed's folder
-(``irl_progress/``), so that a stage cut short (a device call's time limit) goes on from there
+more after the last save, and after the last one, ML-IRL's state is saved under the first seed's
+folder (``irl_progress/``), so that a stage cut short (a device call's time limit) goes on from there
 when it is run again with the same configuration, keys and agents, with the same result
 (tested); the folder is removed once the explanation is saved. Wall times of the parts (compile
 included; for all seeds of a batch) are recorded in ``metrics["time_*"]``, with
@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from utility_jax.agents.sac import SACNets
-from utility_jax.aot import AheadOfTime, Program
+from utility_jax.aot import MEMORY_CHECK_MIN_BYTES, AheadOfTime, Program
 from utility_jax.explain import report
 from utility_jax.explain.cost import CostConfig, CostHParams, CostParams, cost_return, make_cost
 from utility_jax.explain.demos import (
@@ -268,7 +268,7 @@ def explain_preset(name: str) -> ExplainConfig:
                          uniform_actions=2, num_rollouts=2, rollout_episodes=2, q_hidden=(16, 16),
                          q_steps=50, q_batch=32, eval_every=10, q_ensemble=2),
             misleading=MisleadingConfig(top_k=4, policy_candidates=2, uniform_candidates=4,
-                                        ascent_starts=1, ascent_steps=2),
+                                        ascent_starts=1, ascent_steps=2, pair_batch=32),
             progress=False)
     raise ValueError(f"unknown explain preset {name!r}; choose gpu, cpu or tiny")
 
@@ -379,9 +379,11 @@ def _explain(env, policy_fn: PolicyFn, actors: Any, cfg: ExplainConfig, out_dirs
     def on_wait(name: str, waited: float) -> None:
         _log(f"waiting for the compile of {name} ({waited:.0f} s so far)", cfg.progress)
 
-    def on_compiled(name: str, seconds: float) -> None:
-        if seconds >= COMPILE_NOTE_S:
-            _log(f"compiled {name} in {seconds:.0f} s", cfg.progress)
+    def on_compiled(prog: Program) -> None:
+        big = prog.run_bytes is not None and prog.run_bytes >= MEMORY_CHECK_MIN_BYTES
+        if prog.compile_s >= COMPILE_NOTE_S or big:
+            mem = f", {prog.run_bytes / 2.0**30:.1f} GiB of device memory a run" if big else ""
+            _log(f"compiled {prog.name} in {prog.compile_s:.0f} s{mem}", cfg.progress)
 
     with AheadOfTime(cfg.compile_workers, on_wait=on_wait, on_compiled=on_compiled) as aot:
         return _explain_with(aot, env, policy_fn, actors, cfg, out_dirs, keys, hp, batched)
@@ -410,9 +412,10 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
     # ---- the stage's programs, traced now and compiled ahead of time -------------------------
     t = time.perf_counter()
 
-    def ahead(name: str, f: Callable, in_axes: tuple, *args, donate: tuple = ()) -> Program:
+    def ahead(name: str, f: Callable, in_axes: tuple, *args, donate: tuple = (),
+              hint: str = "") -> Program:
         fn = jax.jit(_seed_map(f, in_axes, batched), donate_argnums=donate)
-        return aot.submit(fn, *args, name=name)
+        return aot.submit(fn, *args, name=name, hint=hint)
 
     irl = MLIRL(cfg.irl, env)
     pf = irl.policy_fn()
@@ -478,7 +481,11 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
         return pairs, cost, level, stats
 
     p_low = ahead("misleading", low_level, (0, 0, 0, 0, 0, None, None), q_params_, actor_,
-                  demos_, ph_cost_, k_mis, hp.misleading, hp.cost)
+                  demos_, ph_cost_, k_mis, hp.misleading, hp.cost,
+                  hint=f"Score fewer demonstration pairs at once: --misleading-pair-batch N "
+                       f"(MisleadingConfig.pair_batch, now {cfg.misleading.pair_batch}; "
+                       f"0 is all {cfg.num_demos * T} at once); ML-IRL resumes from its saved "
+                       f"state.")
     pairs_ = p_low.out_info[0]
     p_fid = None
     if cfg.fidelity_rollouts > 0:
@@ -530,8 +537,11 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
                 hist.append(rec)
                 f.write(json.dumps(rec) + "\n")
                 f.flush()
-            if every_s is not None and time.perf_counter() - t_saved >= every_s:
-                # Before the next iteration donates ``st`` (the save is synchronous).
+            if every_s is not None and (time.perf_counter() - t_saved >= every_s
+                                        or i + 1 == n_it):
+                # Before the next iteration donates ``st`` (the save is synchronous); after the
+                # last one too, so that a stage that fails later (out of device memory in the
+                # misleading level, session 67) goes on after ML-IRL when run again.
                 save_checkpoint(ckpt_dir, i + 1, st, {"fingerprint": fingerprint,
                                                       "num_iterations": n_it}, keep=1)
                 t_saved = time.perf_counter()
@@ -614,6 +624,7 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
         metrics["batched_seeds"] = S
         metrics["aot_fallbacks"] = aot.fallbacks
         metrics.update({f"compile_s_{k}": v for k, v in aot.compile_seconds().items()})
+        metrics.update({f"memory_gib_{k}": v for k, v in aot.memory_gib().items()})
         report.write_explanation_json(
             out / "explanation.json", task=str(getattr(env, "task", "?")), pairs=ex.pairs,
             demos=_seed(demos, i), r_hat_scaled=r_hat_scaled[i], metrics=metrics,
