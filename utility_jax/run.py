@@ -140,7 +140,7 @@ class RunArgs:
     --resume and a run from a bundle (the explanation was made with it)."""
     misleading_pair_batch: Optional[int] = None
     """Demonstration pairs whose misleading levels are computed at once (default
-    MisleadingConfig.pair_batch, 2048; 0: all at once). Changes memory, not values: at T = 1000
+    MisleadingConfig.pair_batch, 1024; 0: all at once). Changes memory, not values: at T = 1000
     all 10,000 pairs of 10 demonstrations at once need about 39 GiB for 5 seeds; lower it when
     the stage says the program "misleading" needs more device memory than is free."""
     agent_only: bool = False

@@ -43,12 +43,14 @@ class MisleadingConfig:
     """Best candidates per pair refined by gradient ascent on a' (0: no ascent)."""
     ascent_steps: int = 10
     """Normalised gradient-ascent steps per start."""
-    pair_batch: int = 2048
+    pair_batch: int = 1024
     """Pairs whose candidates are scored at once (``lax.map``'s batch; 0: all at once). Q_omega's
     activations for a batch are pairs x candidates x hidden width x ensemble members: at T = 1000
-    all 10,000 pairs of 10 demonstrations at once asked a 39 GiB buffer of an H100 for 5 seeds
-    (session 67), 2,048 keep it near 8 GiB. Smaller batches change no value, only the order of
-    the XLA loop."""
+    all 10,000 pairs of 10 demonstrations at once asked an H100 for 38.7 GiB for 5 seeds
+    (session 67); in batches of 1,024 XLA's analysis of the program finds 7.5 GiB of
+    temporaries, against 39.6 GiB (``benchmarks/misleading_memory.py``, dev CPU), and T = 100's
+    1,000 pairs a seed run all at once, as before. Batches change no value, only the order of
+    the work."""
 
     def validate(self) -> "MisleadingConfig":
         """Raise ValueError for an impossible configuration."""
