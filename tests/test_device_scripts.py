@@ -31,3 +31,16 @@ def test_bundle_pair_stops_with_its_usage_before_setup(env):
                          env={**base, **env}, cwd=script.parents[2])
     assert got.returncode == 2 and "usage: BUNDLE=" in got.stderr
     assert "setup.sh" not in got.stderr
+
+
+def test_stamp_prefixes_each_line_with_the_clock_and_keeps_the_exit_status():
+    """setup.sh's ``stamp`` (paper_cell.sh pipes its run through it): every line gets HH:MM:SS,
+    nothing is lost, and ${PIPESTATUS[0]} is still the command's."""
+    setup = SCRIPTS[0].parent / "setup.sh"
+    body = setup.read_text()
+    func = body[body.index("stamp() {"):body.index("\n}\n", body.index("stamp() {")) + 3]
+    got = subprocess.run(["bash", "-c", func + '(echo one; echo "two 2"; exit 3) | stamp; '
+                          'echo "exit ${PIPESTATUS[0]}"'], capture_output=True, text=True)
+    lines = got.stdout.splitlines()
+    assert [ln[9:] for ln in lines[:2]] == ["one", "two 2"] and lines[2] == "exit 3"
+    assert all(len(ln.split()[0]) == 8 and ln[2] == ln[5] == ":" for ln in lines[:2])

@@ -20,7 +20,7 @@ timeout "$seconds" python experiments/paper_tables.py --task "${TASK:-ant}" \
     --setting "${SETTING:-delayed}" --seeds "${SEEDS:-3}" --agent-algo "${AGENT_ALGO:-sac}" \
     --jobs "${JOBS:-1}" --preset gpu --methods "$@" --out "${PAPER_OUT:-/tmp/paper_out}" \
     --work /tmp/pw --name "$name" --keep -- --improve-chunks 4 --no-progress ${EXTRA:-} 2>&1 \
-    | tee -a "$log"
+    | stamp | tee -a "$log"
 echo "$label exit: ${PIPESTATUS[0]}"
 cp "$log" "$OUT/"; cp -r "${PAPER_OUT:-/tmp/paper_out}" "$OUT/paper${OUT_TAG:-}"
 # runs.tgz holds the logs of methods run at once (--jobs; /tmp/pw/*.log) too: at most 8 files

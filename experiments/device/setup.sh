@@ -17,4 +17,12 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
 mkdir -p /tmp/paper_out /tmp/pw /tmp/bench
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 # SECONDS: since the calling script began (the wheels' install is most of it on a fresh machine).
+# stamp: each line of a pipe prefixed with the wall clock (HH:MM:SS), so that a log shows where
+# a call's time went between the stages' own lines (session 67: 97 s of a 420 s run were
+# outside them). Use as `cmd 2>&1 | stamp | tee -a "$log"`; ${PIPESTATUS[0]} is still cmd's.
+stamp() {
+  python3 -u -c 'import sys, time
+for line in sys.stdin:
+    sys.stdout.write(time.strftime("%H:%M:%S ") + line)'
+}
 echo "setup.sh: ready ${SECONDS} s into the call"
