@@ -35,6 +35,7 @@ import numpy as np
 from utility_jax.agents.networks import MLP
 from utility_jax.explain.mc_q import QNet, QParams
 from utility_jax.explain.misleading import MisleadingConfig, misleading_level
+from utility_jax.report.metrics import write_json
 
 DTYPE_BYTES = {"f32": 4, "i32": 4, "ui32": 4, "f16": 2, "bf16": 2, "i1": 1, "f64": 8, "i64": 8}
 
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> dict:
            "backend": jax.default_backend(), "jax": jax.__version__, "host": platform.node(),
            "rows": rows}
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(res, indent=1))
+    write_json(a.out, res)
     print(f"wrote {a.out}")
     return res
 

@@ -173,8 +173,9 @@ class AheadOfTime:
         """``workers``: compile threads (``default_workers()`` when None); 0 compiles each
         program in the calling thread when it is submitted (no overlap, the same results).
         ``on_wait(name, seconds)``: told while a program's caller has waited ``WAIT_NOTE_S``
-        seconds or more for its compile (e.g. to log it). ``on_compiled(name, seconds)``: told
-        (from the compiling thread) as each compile ends."""
+        seconds or more for its compile (e.g. to log it). ``on_compiled(program)``: told (from
+        the compiling thread) as each compile ends, the program's ``compile_s`` and ``memory``
+        set."""
         self.workers = default_workers() if workers is None else int(workers)
         self._on_wait = on_wait
         self._on_compiled = on_compiled

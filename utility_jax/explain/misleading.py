@@ -163,11 +163,13 @@ def misleading_level(q_apply: QApply, q_params, obs: jax.Array, action: jax.Arra
                                                   length=cfg.ascent_steps)
         return q_a, best_q, best_a
 
+    def score_one(x):  # one pair, scored as a batch of one (lax.map vmaps it over a batch)
+        return tuple(y[0] for y in score(tuple(z[None] for z in x)))
+
     if cfg.pair_batch and n > cfg.pair_batch:
         # Each pair's candidates and ascent are its own, so batches of pairs change no value.
-        rows = jax.lax.map(lambda x: tuple(y[0] for y in score(tuple(z[None] for z in x))),
-                           (obs, feat, cands), batch_size=cfg.pair_batch)
-        q_a, best_q, best_a = rows
+        q_a, best_q, best_a = jax.lax.map(score_one, (obs, feat, cands),
+                                          batch_size=cfg.pair_batch)
     else:
         q_a, best_q, best_a = score((obs, feat, cands))
     # >= 0 by construction: a itself is a candidate and the ascent only keeps improvements.

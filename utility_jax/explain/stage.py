@@ -320,11 +320,11 @@ def _fmt(recs: list[dict], name: str, spec: str = ".2f") -> str:
 
 
 IRL_PROGRESS = "irl_progress"
+"""The folder (in the first seed's output folder) of ML-IRL's state during the stage."""
 
 COMPILE_NOTE_S = 10.0
 """A program whose compile took this long or longer is logged as its compile ends (the GPU's
 T = 1000 programs took 35-153 s each, session 66)."""
-"""The folder (in the first seed's output folder) of ML-IRL's state during the stage."""
 
 
 def _irl_fingerprint(cfg: ExplainConfig, hp: ExplainHParams, keys: jax.Array, demos: Demos,
