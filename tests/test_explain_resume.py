@@ -1,5 +1,7 @@
 """An explanation stage cut inside ML-IRL resumes from its saved state (``irl_progress/``) to the
-result of the uninterrupted stage, and a saved state of another configuration is not resumed."""
+result of the uninterrupted stage, with the demonstrations saved with it even where the agent's
+policy now acts a little differently (a device that is not bit-reproducible), and a saved state of
+another configuration is not resumed."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ import json
 import shutil
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_explain_batched import _setup
@@ -58,10 +61,21 @@ def test_an_explanation_cut_inside_ml_irl_resumes_to_the_uninterrupted_result(tm
     assert stage._resume_irl(copy[0] / stage.IRL_PROGRESS, fp, n_it, None, copy,
                              False) == (0, None, [])
 
-    resumed = run_explanation_batched(env, policy_fn, actors, cfg, dirs, keys)
+    # Run again where the agents act a little differently (a GPU's scatter-adds, other XLA flags
+    # on a CPU: session 68's dev CPU run restarted ML-IRL because its new demonstrations were
+    # not bit-identical): ML-IRL resumes on the saved demonstrations.
+    def nudged(a, o, k):
+        return policy_fn(a, o, k) * (1.0 - 1e-6)
+
+    obs = jnp.full((4, env.observation_size), 0.3)
+    a0 = jax.tree_util.tree_map(lambda x: x[0], actors)
+    k0 = jax.random.PRNGKey(1)
+    assert not np.array_equal(np.asarray(nudged(a0, obs, k0)), np.asarray(policy_fn(a0, obs, k0)))
+    resumed = run_explanation_batched(env, nudged, actors, cfg, dirs, keys)
     assert resumed[0].metrics["irl_resumed_after"] == 1
     assert not ckpt_dir.exists()
     for a, b in zip(full, resumed, strict=True):
+        # pairs: the demonstrated states and actions of the top-K, so the saved demonstrations
         for name in ("reward_params", "reward_scale", "actor_params", "q_params", "pairs",
                      "cost_params", "level"):
             for x, y in zip(jax.tree_util.tree_leaves(getattr(a, name)),

@@ -327,14 +327,17 @@ COMPILE_NOTE_S = 10.0
 T = 1000 programs took 35-153 s each, session 66)."""
 
 
-def _irl_fingerprint(cfg: ExplainConfig, hp: ExplainHParams, keys: jax.Array, demos: Demos,
+def _irl_fingerprint(cfg: ExplainConfig, hp: ExplainHParams, keys: jax.Array, actors: Any,
                      outs: list[Path]) -> str:
-    """What ML-IRL's iterations depend on (its config, hyperparameters, keys, the demonstrations,
-    hence the agents, and the output folders): a saved state is resumed only when it matches."""
+    """What ML-IRL's iterations depend on (its config and hyperparameters, the keys, the agents
+    whose demonstrations it imitates, how many, and the output folders): a saved state is resumed
+    only when it matches. The demonstrations themselves are saved with the state, not hashed: a
+    device that is not bit-reproducible (a GPU; the dev CPU under other XLA flags, session 68)
+    collects slightly different ones when the stage runs again."""
     h = hashlib.sha256()
     h.update(json.dumps(dataclasses.asdict(cfg.irl), sort_keys=True, default=str).encode())
-    h.update(json.dumps([str(o.resolve()) for o in outs]).encode())
-    for x in jax.tree_util.tree_leaves((hp.irl, keys, demos.obs, demos.action, demos.valid)):
+    h.update(json.dumps([cfg.num_demos, [str(o.resolve()) for o in outs]]).encode())
+    for x in jax.tree_util.tree_leaves((hp.irl, keys, actors)):
         a = np.asarray(jax.device_get(x))
         h.update(str((a.shape, a.dtype)).encode())
         h.update(a.tobytes())
@@ -343,9 +346,10 @@ def _irl_fingerprint(cfg: ExplainConfig, hp: ExplainHParams, keys: jax.Array, de
 
 def _resume_irl(ckpt_dir: Path, fingerprint: str, n_it: int, template: Any, outs: list[Path],
                 progress: bool) -> tuple[int, Any, list[list[dict]]]:
-    """(iterations done, ML-IRL state, each seed's metric lines) of the saved ML-IRL state in
-    ``ckpt_dir`` when it matches ``fingerprint``; (0, None, []) when there is none, it is of
-    another configuration, unreadable, or its metric lines are missing."""
+    """(iterations done, the saved (ML-IRL state, demonstrations), each seed's metric lines) of
+    the state saved in ``ckpt_dir`` (``template``'s structure) when it matches ``fingerprint``;
+    (0, None, []) when there is none, it is of another configuration, unreadable, or its metric
+    lines are missing."""
     from utility_jax.checkpoint import latest_checkpoint, read_meta, restore_checkpoint
     from utility_jax.errors import CheckpointError
 
@@ -368,7 +372,8 @@ def _resume_irl(ckpt_dir: Path, fingerprint: str, n_it: int, template: Any, outs
         _log(f"ML-IRL: the saved state in {ckpt_dir} cannot be resumed ({e}): ML-IRL starts "
              "again", progress)
         return 0, None, []
-    _log(f"ML-IRL: resumed after iteration {done}/{n_it} from {path}", progress)
+    _log(f"ML-IRL: resumed after iteration {done}/{n_it} from {path}, with the demonstrations "
+         "it was made from", progress)
     return done, state, histories
 
 
@@ -498,9 +503,21 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
         p_scale.out_info, demos_)
     times["time_trace_s"] = time.perf_counter() - t
 
-    # ---- demonstrations ----------------------------------------------------------------------
+    # ---- demonstrations (or those of a saved ML-IRL state, with it) ---------------------------
+    from utility_jax.checkpoint import save_checkpoint
+
+    n_it = irl.num_iterations
+    every_s = cfg.irl_checkpoint_s
+    ckpt_dir = outs[0] / IRL_PROGRESS
+    fingerprint = _irl_fingerprint(cfg, hp, keys, actors, outs) if every_s is not None else ""
+    done, saved, histories = (_resume_irl(ckpt_dir, fingerprint, n_it, (st_, demos_), outs,
+                                          cfg.progress)
+                              if every_s is not None else (0, None, []))
     t = time.perf_counter()
-    demos: Demos = jax.block_until_ready(p_demos(actors, k_demo))
+    if done:
+        st, demos = saved
+    else:
+        demos = jax.block_until_ready(p_demos(actors, k_demo))
     times["time_demos_s"] = time.perf_counter() - t
     demo_returns = _per_seed({"r": jnp.sum(demos.dense_reward * demos.valid, axis=-1).mean(-1)}, S)
     _log(f"{cfg.num_demos} demonstrations, mean return {_fmt(demo_returns, 'r')} (programs "
@@ -509,14 +526,6 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
 
     # ---- high level: ML-IRL ------------------------------------------------------------------
     t = time.perf_counter()
-    n_it = irl.num_iterations
-    from utility_jax.checkpoint import save_checkpoint
-
-    every_s = cfg.irl_checkpoint_s
-    ckpt_dir = outs[0] / IRL_PROGRESS
-    fingerprint = _irl_fingerprint(cfg, hp, keys, demos, outs) if every_s is not None else ""
-    done, st, histories = (_resume_irl(ckpt_dir, fingerprint, n_it, st_, outs, cfg.progress)
-                           if every_s is not None else (0, None, []))
     if done == 0:
         shutil.rmtree(ckpt_dir, ignore_errors=True)
         st = p_init(k_irl, demos, hp.irl)
@@ -542,8 +551,8 @@ def _explain_with(aot: AheadOfTime, env, policy_fn: PolicyFn, actors: Any, cfg: 
                 # Before the next iteration donates ``st`` (the save is synchronous); after the
                 # last one too, so that a stage that fails later (out of device memory in the
                 # misleading level, session 67) goes on after ML-IRL when run again.
-                save_checkpoint(ckpt_dir, i + 1, st, {"fingerprint": fingerprint,
-                                                      "num_iterations": n_it}, keep=1)
+                save_checkpoint(ckpt_dir, i + 1, (st, demos),
+                                {"fingerprint": fingerprint, "num_iterations": n_it}, keep=1)
                 t_saved = time.perf_counter()
             if cfg.progress and (i + 1) % max(1, n_it // 10) == 0:
                 _log(f"ML-IRL {i + 1}/{n_it}: stochastic pi_hat return "
