@@ -9,9 +9,10 @@ iterations (one jitted iteration each, with the state donated), which prints pro
 more after the last save, and after the last one, ML-IRL's state is saved under the first seed's
 folder (``irl_progress/``) with the demonstrations it learns from, so that a stage cut short (a
 device call's time limit) goes on from there, on those demonstrations, when it is run again with
-the same configuration, keys and agents, with the same result (tested); the folder is removed once the explanation is saved. Wall times of the parts (compile
-included; for all seeds of a batch) are recorded in ``metrics["time_*"]``, with
-``metrics["batched_seeds"]`` the number of seeds."""
+the same configuration, keys and agents, with the same result (tested); the folder is removed
+once the explanation is saved. Wall times of the parts (compile included; for all seeds of a
+batch) are recorded in ``metrics["time_*"]``, with ``metrics["batched_seeds"]`` the number of
+seeds."""
 
 from __future__ import annotations
 
