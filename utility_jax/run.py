@@ -143,6 +143,10 @@ class RunArgs:
     MisleadingConfig.pair_batch, 1024; 0: all at once). Changes memory, not values: at T = 1000
     all 10,000 pairs of 10 demonstrations at once need about 39 GiB for 5 seeds; lower it when
     the stage says the program "misleading" needs more device memory than is free."""
+    stall_exit_s: float = 600.0
+    """On the CPU backend: end the run (exit status 75, with the command that resumes it on one
+    core) when the process uses under 2% of a core for this many seconds, XLA's CPU wedge
+    (README, "If a CPU run stops making progress"); 0: never. Ignored on a GPU."""
     agent_only: bool = False
     """Run only the agent and evaluate stages. A resumed --agent-only run stays one unless
     --no-agent-only is given, which goes on to the explanation and improvement stages."""
@@ -279,8 +283,21 @@ def _read_evaluation(path: Path) -> dict | None:
     return ev if ok else None
 
 
+_WATCHES: list = []
+"""The stall watchdogs that main() started (stopped when it returns or raises)."""
+
+
 def main(argv: list[str] | None = None) -> Path:
     """Parse the command line, run the implemented stages, and return the run directory."""
+    try:
+        return _main(argv)
+    finally:
+        # An in-process caller (the tests, a notebook) goes on without the run's watchdog.
+        while _WATCHES:
+            _WATCHES.pop().stop()
+
+
+def _main(argv: list[str] | None) -> Path:
     argv = sys.argv[1:] if argv is None else argv
     args = tyro.cli(RunArgs, args=argv)
     args._explicit = {a.lstrip("-").split("=")[0].replace("-", "_") for a in argv
@@ -385,6 +402,9 @@ def main(argv: list[str] | None = None) -> Path:
     elif args.improve_init_alpha is not None and not args.improve_init_alpha > 0:
         raise SystemExit(f"--improve-init-alpha must be > 0 (got {args.improve_init_alpha}): "
                          "the temperature is learned in log space")
+    if not args.stall_exit_s >= 0:
+        raise SystemExit(f"--stall-exit-s must be >= 0 (got {args.stall_exit_s}); 0 turns the "
+                         "watchdog off")
     cfg.validate()
     if not args.agent_only:
         try:
@@ -414,6 +434,10 @@ def main(argv: list[str] | None = None) -> Path:
     print(f"[utility_jax] task={args.task} delay={args.delay} T={args.episode_length} "
           f"preset={preset} ({jax.default_backend()}: {jax.devices()[0].device_kind}) "
           f"seeds={args.seeds} on {n_dev} device(s) -> {run_dir}")
+    if jax.default_backend() == "cpu" and args.stall_exit_s > 0:
+        from utility_jax.stall_watch import watch_run
+
+        _WATCHES.append(watch_run(run_dir, args.stall_exit_s))
     sizes = (f"G={cfg.grad_updates_per_step}, batch {cfg.batch_size}"
              if hasattr(cfg, "grad_updates_per_step") else
              f"unroll {cfg.unroll_length}, {cfg.num_minibatches} minibatches x "
