@@ -22,7 +22,10 @@ steps differ), (b) the last iteration's g across replicas (histories apart), (c)
 replica's mean g over the chunk, and (d) theta's displacement over the chunk. (d) is what the
 outer loop does: if the replicas move theta in unrelated directions, the outer step is noise.
 Also: cos of (c)'s mean between consecutive points, and within each replica ||mean_t g_t|| /
-mean_t ||g_t|| (1: a steady direction; ~1/sqrt(iterations): a random walk).
+mean_t ||g_t|| (1: a steady direction; ~1/sqrt(iterations): a random walk); and g's component
+along a constant shift of r_theta (the output bias: E[sum_k gamma^k (Lam^r_k - kappa Lam^c_k)] /
+alpha up to the 1/T of the mean), whose sign says whether the step raises or lowers the shaping
+everywhere.
 
     python experiments/hypergradient_snr.py runs/ant-cpu-s7 \\
         --out results/cpu/hypergradient_snr/utility_s0.json
@@ -69,6 +72,21 @@ def snr_stats(g: np.ndarray) -> dict:
             "signal_sq": signal2, "noise_sq": sigma2, "snr_single": snr,
             "estimates_for_snr_1": (1.0 / snr) if snr > 0 else None,
             "mean_pairwise_cosine": pair}
+
+
+def shift_component(tree) -> np.ndarray:
+    """The output-layer bias of a (batched) gradient or move of the shaping net, shape
+    (batch...): r_theta = r + MLP_theta, so d r_theta / d bias = 1 at every step, and this is
+    g's component along a constant shift of r_theta (its sign: whether the estimate raises or
+    lowers the shaping everywhere; on hopper a lower one makes ending the episode pay)."""
+    out = tree["params"][max(tree["params"], key=lambda k: int(k.split("_")[-1]))]
+    return np.asarray(out["bias"])[..., 0]
+
+
+def shift_stats(x: np.ndarray) -> dict:
+    """Mean, sample std and the fraction of positive values of N scalar estimates."""
+    return {"mean": float(x.mean()), "std": float(x.std(ddof=1)) if x.size > 1 else 0.0,
+            "positive_fraction": float((x > 0).mean())}
 
 
 def main() -> None:
@@ -135,13 +153,17 @@ def main() -> None:
         g_t = np.concatenate([x.reshape(n_rep, n_it, -1)
                               for x in jax.tree_util.tree_leaves(gs)], axis=2)  # (N, L, n)
         g_mean = g_t.mean(1)
+        shift = shift_component(gs)                       # (N, L): the constant-shift part
         within = np.linalg.norm(g_mean, axis=1) / np.linalg.norm(g_t, axis=2).mean(1)
         row = {"chunk": c, "env_steps": int(st.env_steps), "lambda": float(st.lam),
                "alpha": float(jnp.exp(st.sac.log_alpha)),
                "first_iteration": snr_stats(g_t[:, 0]), "last_iteration": snr_stats(g_t[:, -1]),
                "chunk_mean": snr_stats(g_mean), "theta_move": snr_stats(flat(move)),
                "within_replica_steadiness": float(within.mean()),
-               "random_walk_steadiness": float(1 / np.sqrt(cfg.sac.steps_per_chunk))}
+               "random_walk_steadiness": float(1 / np.sqrt(cfg.sac.steps_per_chunk)),
+               "shift_first_iteration": shift_stats(shift[:, 0]),
+               "shift_chunk_mean": shift_stats(shift.mean(1)),
+               "shift_move": shift_stats(shift_component(move))}
         if m is not None:
             row["eval_return"] = float(m["eval_return"])
         centre = g_mean.mean(0)
@@ -155,7 +177,10 @@ def main() -> None:
               f"{row['chunk_mean']['snr_single']:.3g}  theta move cos "
               f"{row['theta_move']['mean_pairwise_cosine']:.3f}  steadiness {within.mean():.3f} "
               f"(walk {row['random_walk_steadiness']:.3f})  cos(prev point) "
-              f"{row.get('cosine_with_previous_point', float('nan')):.3f}", flush=True)
+              f"{row.get('cosine_with_previous_point', float('nan')):.3f}  shift: chunk-mean g "
+              f"{row['shift_chunk_mean']['mean']:+.3g} (positive in "
+              f"{row['shift_chunk_mean']['positive_fraction']:.0%}), move "
+              f"{row['shift_move']['mean']:+.3g}", flush=True)
     steps_per_estimate = cfg.n_mid * cfg.sac.num_envs
     res = {"run_dir": str(a.run_dir), "seed": seed, "variant": a.variant, "budget": budget,
            "num_envs": cfg.sac.num_envs,

@@ -30,3 +30,29 @@ def test_flat_concatenates_batched_leaves():
     snr = load_experiment("hypergradient_snr")
     tree = {"a": np.ones((3, 2, 2)), "b": np.zeros((3, 5))}
     assert snr.flat(tree).shape == (3, 9)
+
+
+def test_shift_component_is_the_mean_surrogate_weight_over_alpha():
+    """g's output-bias component is E[gamma^k (Lam^r_k - kappa Lam^c_k)] / alpha (the gradient of
+    the surrogate along a constant shift of r_theta), at theta_0 and at a trained-looking theta."""
+    import jax
+
+    from utility_jax.improve.hypergradient import SurrogateBatch, surrogate_hypergradient
+    from utility_jax.improve.shaping import ShapingNet, shaping_init, shaping_reward
+
+    snr = load_experiment("hypergradient_snr")
+    net = ShapingNet()
+    rng = np.random.default_rng(1)
+    batch = SurrogateBatch(*(np.asarray(rng.normal(size=(7, 32)), np.float32) for _ in range(6)))
+    kappa, alpha = 0.3, 0.7
+    weight = batch.disc * (batch.lam_r - kappa * batch.lam_c)
+    theta0 = shaping_init(net, jax.random.PRNGKey(0))
+    moved = jax.tree_util.tree_map(lambda x: x + 0.1 * np.ones_like(x), theta0)
+    for theta in (theta0, moved):
+        g = surrogate_hypergradient(lambda th, r, rh: shaping_reward(net, th, r, rh), theta,
+                                    batch, kappa, alpha)
+        np.testing.assert_allclose(snr.shift_component(g), weight.mean() / alpha, rtol=1e-5)
+    stacked = jax.tree_util.tree_map(lambda x: np.stack([x, 2 * x]), theta0)
+    assert snr.shift_component(stacked).shape == (2,)
+    s = snr.shift_stats(np.array([1.0, -1.0, 3.0]))
+    assert s["mean"] == 1.0 and s["positive_fraction"] == 2 / 3
