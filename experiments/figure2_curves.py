@@ -85,6 +85,19 @@ def panel_title(setting: str, task: str, curves: dict) -> str:
     return f"{setting} {task}, {n} seed{'' if n == '1' else 's'}"
 
 
+def method_colors(panels: dict) -> dict:
+    """One colour per method across all panels ({label: "C<i>"}, in order of first appearance):
+    a method missing from one panel (a cut cell) leaves the others' colours as they are, and
+    the agent's algorithm continued ("SAC / PPO / TD3 continued") shares one colour."""
+    def key(label: str) -> str:
+        return "continued" if label.endswith(" continued") else label
+
+    order: list[str] = []
+    for curves in panels.values():
+        order += [key(lb) for lb in curves if key(lb) not in order]
+    return {lb: f"C{order.index(key(lb)) % 10}" for curves in panels.values() for lb in curves}
+
+
 def figure2(results: Path, setting: str, tasks: list[str], out: Path,
             reference: Path | None = None, methods: tuple[str, ...] | None = TABLE1_METHODS,
             tag: str = "") -> dict:
@@ -120,13 +133,14 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
                          f"{', '.join(tasks)}; methods {', '.join(methods or ['any'])}): run "
                          "experiments/paper_tables.py first")
     titles = {task: panel_title(setting, task, curves) for task, curves in panels.items()}
+    colors = method_colors(panels)
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
     for ax, (task, curves) in zip(axes[0], panels.items(), strict=True):
         for label, c in curves.items():
             x = np.asarray(c["env_steps"]) / 1e4
             m, s = np.asarray(c["mean"]), np.asarray(c["std"])
-            ax.plot(x, m, marker="o", ms=3, label=label)
-            ax.fill_between(x, m - s, m + s, alpha=0.18)
+            ax.plot(x, m, marker="o", ms=3, label=label, color=colors[label])
+            ax.fill_between(x, m - s, m + s, alpha=0.18, color=colors[label])
         agent = next(iter(curves.values()))["agent_mean"]
         ax.axhline(agent, color="k", ls="--", lw=1, label=agent_labels[task])
         if task in zero_lines:
@@ -149,7 +163,7 @@ def figure2(results: Path, setting: str, tasks: list[str], out: Path,
     plt.close(fig)
     summary = {"setting": setting, "methods": list(methods) if methods is not None else None,
                "panels": panels, "titles": titles, "zero_action": zero_lines,
-               "agent_labels": agent_labels,
+               "agent_labels": agent_labels, "colors": colors,
                "missing": missing}
     (out / f"{stem}.json").write_text(json.dumps(summary, indent=1))
     return summary

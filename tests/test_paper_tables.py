@@ -150,6 +150,18 @@ def test_figure2_names_each_panels_own_agent(tmp_path):
     assert list(s["panels"]["ant_ppo"]) == ["PPO continued"]
 
 
+def test_figure2_keeps_each_methods_colour_across_panels():
+    """A method cut from one panel (hopper's RICE of Table 4, session 69) does not shift the
+    colours of the methods after it, and "<algo> continued" shares one colour."""
+    f2 = load_experiment("figure2_curves")
+    colors = f2.method_colors({
+        "ant_ppo": {"PPO continued": {}, "UTILITY": {}, "RICE": {}, "SIL": {}},
+        "hopper_ppo": {"PPO continued": {}, "UTILITY": {}, "SIL": {}},
+        "hopper_td3": {"TD3 continued": {}, "SIL": {}, "LIR": {}}})
+    assert colors == {"PPO continued": "C0", "TD3 continued": "C0", "UTILITY": "C1",
+                      "RICE": "C2", "SIL": "C3", "LIR": "C4"}
+
+
 def test_figure2_takes_each_methods_last_recorded_curve_and_names_missing_tasks(tmp_path):
     f2 = load_experiment("figure2_curves")
     curve = lambda rows: {"env_steps": [10.0, 20.0], "eval_per_seed": rows}  # noqa: E731
