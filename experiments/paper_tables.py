@@ -50,8 +50,9 @@ import numpy as np
 
 PAPER_OUT = Path("results/paper")
 """Where the paper tables' records are kept (``--out``'s default): runs at the defaults only."""
-PROBE_OPTIONS = ("theta_lr", "critic_warmup_updates", "improve_init_alpha", "irl_iterations",
-                 "irl_objective", "irl_reward_lr", "irl_reward_init_scale", "irl_alpha")
+PROBE_OPTIONS = ("theta_lr", "critic_warmup_updates", "improve_init_alpha",
+                 "hypergradient_baseline", "irl_iterations", "irl_objective", "irl_reward_lr",
+                 "irl_reward_init_scale", "irl_alpha")
 """`utility_jax.run` options that a record keeps (None: the default). A record with one set is a
 probe's, for a results folder of its own: `merge` refuses it into `PAPER_OUT`."""
 

@@ -56,3 +56,40 @@ def test_shift_component_is_the_mean_surrogate_weight_over_alpha():
     assert snr.shift_component(stacked).shape == (2,)
     s = snr.shift_stats(np.array([1.0, -1.0, 3.0]))
     assert s["mean"] == 1.0 and s["positive_fraction"] == 2 / 3
+
+
+def test_mean_baseline_removes_exactly_the_constant_shift_component():
+    """baseline="mean": g's output-bias component is 0, and g equals the gradient of the
+    surrogate whose weights are centred by hand (so only the level of r_theta is dropped); an
+    unknown baseline raises."""
+    import jax
+    import jax.numpy as jnp
+    import pytest
+
+    from utility_jax.improve.hypergradient import SurrogateBatch, surrogate_hypergradient
+    from utility_jax.improve.shaping import ShapingNet, shaping_init, shaping_reward
+
+    snr = load_experiment("hypergradient_snr")
+    net = ShapingNet()
+    rng = np.random.default_rng(2)
+    batch = SurrogateBatch(*(np.asarray(rng.normal(size=(5, 16)), np.float32) for _ in range(6)))
+    batch = batch._replace(lam_r=batch.lam_r + 3.0)  # weights of nonzero mean
+    kappa, alpha = 0.2, 0.5
+    theta = jax.tree_util.tree_map(lambda x: x + 0.1, shaping_init(net, jax.random.PRNGKey(3)))
+
+    def reward(th, r, rh):
+        return shaping_reward(net, th, r, rh)
+
+    plain = surrogate_hypergradient(reward, theta, batch, kappa, alpha)
+    centred = surrogate_hypergradient(reward, theta, batch, kappa, alpha, baseline="mean")
+    assert abs(float(snr.shift_component(plain))) > 1e-2
+    np.testing.assert_allclose(snr.shift_component(centred), 0.0, atol=1e-6)
+    w = batch.disc * (batch.lam_r - kappa * batch.lam_c)
+    w = w - w.mean()
+    by_hand = jax.grad(lambda th: jnp.mean(reward(th, batch.r, batch.r_hat) * w) / alpha)(theta)
+    leaves = zip(jax.tree_util.tree_leaves(centred), jax.tree_util.tree_leaves(by_hand),
+                 strict=True)
+    for a, b in leaves:
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="unknown hypergradient baseline"):
+        surrogate_hypergradient(reward, theta, batch, kappa, alpha, baseline="median")

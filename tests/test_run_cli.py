@@ -212,6 +212,21 @@ def test_critic_warmup_updates_is_validated_recorded_and_reaches_the_improve_con
     assert icfg.sac.total_env_steps == icfg.sac.learning_starts + 3 * per_chunk
 
 
+def test_hypergradient_baseline_is_recorded_and_reaches_the_improve_config(tmp_path):
+    """--hypergradient-baseline mean is in config.json and in the ImproveConfig (None keeps the
+    paper's estimator); an ImproveConfig with another value is refused by validate()."""
+    import dataclasses
+
+    d = run.main(TINY + ["--out", str(tmp_path), "--name", "hb", "--hypergradient-baseline",
+                         "mean", "--stop-after-chunks", "1"])
+    assert json.loads((d / "config.json").read_text())["hypergradient_baseline"] == "mean"
+    assert run.improve_config("tiny", run.RunArgs()).hypergradient_baseline is None
+    icfg = run.improve_config("tiny", run.RunArgs(hypergradient_baseline="mean"))
+    assert icfg.hypergradient_baseline == "mean"
+    with pytest.raises(ValueError, match="hypergradient_baseline must be None or 'mean'"):
+        dataclasses.replace(icfg, hypergradient_baseline="median").validate()
+
+
 def test_improve_init_alpha_is_validated_recorded_and_reaches_the_hyperparameters(tmp_path):
     """--improve-init-alpha <= 0 is refused before any work; a given value is in config.json,
     and in the per-seed ImproveHParams, where only the inner SAC's starting temperature changes

@@ -482,6 +482,8 @@ def run_after_agent(env, cfg: PipelineConfig, run_dir: Path, ts, *, seed: int, s
                 + (f", theta_lr {float(hps.theta_lr[0]):g}" if icfg.shaped else "")
                 + (f", {icfg.critic_warmup_updates} critic warm-up updates"
                    if icfg.critic_warmup_updates else "")
+                + (f", hypergradient baseline {icfg.hypergradient_baseline}"
+                   if icfg.hypergradient_baseline and icfg.shaped else "")
                 + (f", inner temperature from "
                    f"{[round(float(a), 4) for a in hps.sac.init_alpha]}"
                    if cfg.improve_init_alpha is not None else ""))

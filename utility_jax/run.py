@@ -102,6 +102,11 @@ class RunArgs:
     """Critic-only updates (SAC critic, Q_r, Q_c; actor frozen at pi_hat) after the improvement
     stage's pi_hat warm-up collection, before its first actor update (UTILITY and its variants;
     default ImproveConfig.critic_warmup_updates, 0). Kept by --resume."""
+    hypergradient_baseline: Optional[Literal["mean"]] = None
+    """What is subtracted from the weights of UTILITY's surrogate hypergradient (default None:
+    nothing, the paper's estimator; "mean": their batch mean, so that the outer step never
+    shifts r_theta by a constant everywhere: docs/improve.md, "The constant shift"). A probe,
+    not the paper's method. Kept by --resume."""
     improve_init_alpha: Optional[Union[float, Literal["agent"]]] = None
     """Entropy temperature the inner SAC of UTILITY and its variants starts from, then learns as
     usual (default SACHParams.init_alpha, 1.0: pi_hat's own temperature in ML-IRL); "agent":
@@ -152,14 +157,15 @@ class RunArgs:
     --no-agent-only is given, which goes on to the explanation and improvement stages."""
 
 
-IMPROVE_OPTIONS = ("theta_lr", "critic_warmup_updates", "improve_init_alpha")
+IMPROVE_OPTIONS = ("theta_lr", "critic_warmup_updates", "improve_init_alpha",
+                   "hypergradient_baseline")
 """The RunArgs fields that change UTILITY's improvement stage from its defaults (None: the
 default): written to config.json, kept by --resume, recorded by experiments/paper_tables.py."""
 
 
 def improve_config(preset: str, args: RunArgs):
-    """The improvement stage's ImproveConfig: the preset's, with --improve-chunks and
-    --critic-warmup-updates applied where given; validated."""
+    """The improvement stage's ImproveConfig: the preset's, with --improve-chunks,
+    --critic-warmup-updates and --hypergradient-baseline applied where given; validated."""
     from utility_jax.presets import improve_preset
 
     icfg = improve_preset(preset)
@@ -169,6 +175,8 @@ def improve_config(preset: str, args: RunArgs):
             icfg.sac, total_env_steps=icfg.sac.learning_starts + args.improve_chunks * per))
     if args.critic_warmup_updates is not None:
         icfg = dataclasses.replace(icfg, critic_warmup_updates=args.critic_warmup_updates)
+    if args.hypergradient_baseline is not None:
+        icfg = dataclasses.replace(icfg, hypergradient_baseline=args.hypergradient_baseline)
     icfg.validate()
     return icfg
 

@@ -55,14 +55,26 @@ def surrogate_hypergradient(
     batch: SurrogateBatch,
     kappa,
     alpha=1.0,
+    baseline: str | None = None,
 ):
     """g_theta = grad_theta mean(gamma^k r_theta(r_k, r_hat_k) sg(Lam^r_k - kappa Lam^c_k)) / alpha.
 
     `reward_of_theta(theta, r, r_hat)` is the shaping reward. The mean over the steps estimates
     E[sum_k ...] / T for steps spread uniformly over episode times; the constant 1/T does not
     change the direction (and Adam removes it).
+
+    `baseline="mean"` subtracts the batch mean from the weights gamma^k (Lam^r_k - kappa Lam^c_k)
+    (not the paper's estimator). The surrogate then does not change when r_theta is shifted by
+    a constant, so g_theta has no component along that shift: in an MDP without terminations the
+    shift's true component is 0 (a constant added to every reward changes no soft-optimal
+    policy), and with terminations it is what the critics' errors push the shaping's level by
+    (docs/improve.md, "The constant shift").
     """
     weight = jax.lax.stop_gradient(batch.disc * (batch.lam_r - kappa * batch.lam_c))
+    if baseline == "mean":
+        weight = weight - jnp.mean(weight)
+    elif baseline is not None:
+        raise ValueError(f"unknown hypergradient baseline {baseline!r}; choose None or 'mean'")
 
     def surrogate(th):
         return jnp.mean(reward_of_theta(th, batch.r, batch.r_hat) * weight) / alpha

@@ -22,7 +22,7 @@ alone, no constraint).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Literal, NamedTuple
+from typing import Any, Callable, Literal, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -96,6 +96,9 @@ class ImproveConfig:
     jc_mc_rate: float = 0.5
     """EMA rate of the "mc" J_c_hat per update (each update already averages all the envs whose
     episode ended at that step)."""
+    hypergradient_baseline: Optional[Literal["mean"]] = None
+    """None: the paper's surrogate hypergradient; "mean": its weights minus their batch mean, so
+    that g_theta never moves r_theta's level everywhere at once (`surrogate_hypergradient`)."""
 
     @property
     def constrained(self) -> bool:
@@ -124,6 +127,9 @@ class ImproveConfig:
             raise ValueError(f"jc_mc_rate must be in (0, 1], got {self.jc_mc_rate}")
         if self.jc_estimator not in ("critic", "mc"):
             raise ValueError(f"jc_estimator must be 'critic' or 'mc', got {self.jc_estimator!r}")
+        if self.hypergradient_baseline not in (None, "mean"):
+            raise ValueError(f"hypergradient_baseline must be None or 'mean', got "
+                             f"{self.hypergradient_baseline!r}")
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
         if self.n_inner < 1 or self.n_mid < 1 or self.adv_samples < 1:
@@ -507,7 +513,8 @@ class Improver:
         k_den = (1 - rate) * st.kappa_den + rate * den
         kappa = kappa_from_terms(k_num, k_den, lam_last) if self.cfg.constrained else jnp.zeros(())
         alpha = jnp.exp(st.sac.log_alpha)
-        g = surrogate_hypergradient(self.shaped_reward, st.theta, batch, kappa, alpha) \
+        g = surrogate_hypergradient(self.shaped_reward, st.theta, batch, kappa, alpha,
+                                    self.cfg.hypergradient_baseline) \
             if self.cfg.shaped else jax.tree_util.tree_map(jnp.zeros_like, st.theta)
         return g, kappa, k_num, k_den
 
