@@ -67,8 +67,8 @@ def surrogate_hypergradient(
     (not the paper's estimator). The surrogate then does not change when r_theta is shifted by
     a constant, so g_theta has no component along that shift: in an MDP without terminations the
     shift's true component is 0 (a constant added to every reward changes no soft-optimal
-    policy), and with terminations it is what the critics' errors push the shaping's level by
-    (docs/improve.md, "The constant shift").
+    policy); with terminations it is not, and the baseline drops it with the critics' errors in
+    its estimate (docs/improve.md, "The constant shift").
     """
     weight = jax.lax.stop_gradient(batch.disc * (batch.lam_r - kappa * batch.lam_c))
     if baseline == "mean":
